@@ -1,0 +1,74 @@
+"""The transition store the ensemble is fitted on (``D'`` of Algorithm 2).
+
+An SB3 :class:`~stable_baselines3.common.buffers.ReplayBuffer`, so ``save_replay_buffer``/``load_replay_buffer``
+and ``CheckpointCallback(save_replay_buffer=True)`` work as for SAC. It holds raw (unnormalised) observations;
+``timeouts`` mark truncations so that only real terminations count as terminal.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+from stable_baselines3.common.buffers import ReplayBuffer
+
+__all__ = ["TransitionBuffer", "Transitions"]
+
+
+class Transitions(NamedTuple):
+    """Flat arrays of every stored transition, oldest first within each env."""
+
+    obs: np.ndarray
+    actions: np.ndarray
+    next_obs: np.ndarray
+    rewards: np.ndarray
+    terminated: np.ndarray
+
+
+class TransitionBuffer(ReplayBuffer):
+    """Replay buffer of raw transitions with whole-buffer access for model fitting.
+
+    Takes the arguments of :class:`~stable_baselines3.common.buffers.ReplayBuffer`; timeouts are always
+    tracked (``handle_timeout_termination=True``) so that :attr:`Transitions.terminated` excludes truncations.
+    """
+
+    def __init__(self, *args, **kwargs) -> None:  # type: ignore[no-untyped-def]
+        kwargs.setdefault("handle_timeout_termination", True)
+        kwargs.setdefault("optimize_memory_usage", False)
+        if kwargs["optimize_memory_usage"]:
+            raise ValueError("TransitionBuffer needs next observations stored: optimize_memory_usage must be False")
+        super().__init__(*args, **kwargs)
+
+    def num_transitions(self) -> int:
+        return self.size() * self.n_envs
+
+    def all_transitions(self) -> Transitions:
+        """Every stored transition, flattened over envs (``(N, dim)`` arrays)."""
+        n = self.size()
+        if n == 0:
+            raise ValueError("The buffer is empty: collect transitions before fitting the model")
+        if self.full:
+            # Oldest first, so that a later split or print reads in time order.
+            order = np.concatenate([np.arange(self.pos, self.buffer_size), np.arange(0, self.pos)])
+        else:
+            order = np.arange(n)
+
+        def flat(array: np.ndarray) -> np.ndarray:
+            picked = array[order]
+            return picked.swapaxes(0, 1).reshape(n * self.n_envs, *picked.shape[2:])
+
+        obs = flat(self.observations).reshape(n * self.n_envs, -1).astype(np.float32)
+        next_obs = flat(self.next_observations).reshape(n * self.n_envs, -1).astype(np.float32)
+        actions = flat(self.actions).reshape(n * self.n_envs, -1).astype(np.float32)
+        rewards = flat(self.rewards).reshape(-1).astype(np.float32)
+        dones = flat(self.dones).reshape(-1)
+        timeouts = flat(self.timeouts).reshape(-1)
+        terminated = (dones > 0.5) & ~(timeouts > 0.5)
+        return Transitions(obs, actions, next_obs, rewards, terminated)
+
+    def sample_states(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        """``n`` observations drawn uniformly from the buffer, e.g. for labelling by the planner."""
+        upper = self.size()
+        rows = rng.integers(0, upper, size=n)
+        envs = rng.integers(0, self.n_envs, size=n)
+        return self.observations[rows, envs].reshape(n, -1).astype(np.float32)

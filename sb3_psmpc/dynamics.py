@@ -1,0 +1,362 @@
+"""Probabilistic ensemble dynamics model (paper Sec. III-B, III-C; Eq. 1, 2, 4, 5).
+
+All ``M`` members live in one module whose weights are stacked tensors of shape ``(M, in, out)``, so a single
+``torch.baddbmm`` per layer evaluates every member on its own batch of rows. A member-index tensor picks which
+member serves which group of rows; that is how the planner runs TS1, TSinf, expectation and the single member
+that Thompson sampling plans with, without a Python loop over members.
+
+This module knows nothing of gymnasium, SB3 or the planner: it maps ``(obs, action)`` to a Gaussian over
+``next_obs - obs`` (and optionally the reward) and fits itself to arrays.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch as th
+import torch.nn.functional as F
+from torch import nn
+
+__all__ = ["ProbabilisticEnsemble", "FitReport", "PlanningWeights"]
+
+_ACTIVATIONS = {"silu": F.silu, "relu": F.relu, "tanh": th.tanh, "elu": F.elu}
+
+
+@dataclass
+class FitReport:
+    """What one call of :meth:`ProbabilisticEnsemble.fit` did, for logging."""
+
+    train_loss: float
+    holdout_mse: float
+    holdout_nll: float
+    epistemic_std: float
+    aleatoric_std: float
+    epochs: int
+    n_train: int
+    n_holdout: int
+    seconds: float
+    best_epoch_per_member: list[int] = field(default_factory=list)
+
+
+@dataclass
+class PlanningWeights:
+    """Weights prepared for fast rollouts: input normaliser folded into layer 0, members already selected.
+
+    ``weights[i]`` has shape ``(G, in, out)`` and ``biases[i]`` ``(G, 1, out)``, where ``G`` is the number of
+    row groups of the rollout (one per member in ensemble modes, one per env in Thompson mode).
+    """
+
+    weights: list[th.Tensor]
+    biases: list[th.Tensor]
+    min_logvar: th.Tensor
+    max_logvar: th.Tensor
+    activation: str
+    dtype: th.dtype
+
+
+class ProbabilisticEnsemble(nn.Module):
+    """``M`` Gaussian MLPs ``N(mu, sigma^2 | x, u)`` over the state delta, evaluated in one batched pass.
+
+    :param obs_dim: size of the flat observation
+    :param action_dim: size of the flat action
+    :param ensemble_size: number of members ``M``
+    :param hidden_sizes: widths of the hidden layers (PETS: four layers of 200)
+    :param activation: ``"silu"`` (PETS' swish), ``"relu"``, ``"tanh"`` or ``"elu"``
+    :param learn_reward: also predict the reward as one more output dimension
+    :param init_max_logvar: initial upper soft bound of the log-variance (PETS: 0.5)
+    :param init_min_logvar: initial lower soft bound of the log-variance (PETS: -10)
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        ensemble_size: int = 5,
+        hidden_sizes: tuple[int, ...] | list[int] = (200, 200, 200, 200),
+        activation: str = "silu",
+        learn_reward: bool = False,
+        init_max_logvar: float = 0.5,
+        init_min_logvar: float = -10.0,
+    ) -> None:
+        super().__init__()
+        if activation not in _ACTIVATIONS:
+            raise ValueError(f"Unknown activation {activation!r}; choose one of {sorted(_ACTIVATIONS)}")
+        if ensemble_size < 1:
+            raise ValueError(f"ensemble_size must be >= 1, got {ensemble_size}")
+        self.obs_dim = obs_dim
+        self.action_dim = action_dim
+        self.ensemble_size = ensemble_size
+        self.hidden_sizes = tuple(int(h) for h in hidden_sizes)
+        self.activation = activation
+        self.learn_reward = learn_reward
+        self.in_dim = obs_dim + action_dim
+        # Targets: the state delta (Eq. 1), then optionally the reward.
+        self.out_dim = obs_dim + (1 if learn_reward else 0)
+
+        sizes = [self.in_dim, *self.hidden_sizes]
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
+            self.weights.append(nn.Parameter(self._init_weight(fan_in, fan_out)))
+            self.biases.append(nn.Parameter(th.zeros(ensemble_size, 1, fan_out)))
+        # The head outputs mean and log-variance side by side.
+        self.weights.append(nn.Parameter(self._init_weight(sizes[-1], 2 * self.out_dim)))
+        self.biases.append(nn.Parameter(th.zeros(ensemble_size, 1, 2 * self.out_dim)))
+        # Learnable soft bounds keep the variance away from 0 and infinity outside the data (PETS, App. A.1).
+        self.max_logvar = nn.Parameter(th.full((1, 1, self.out_dim), float(init_max_logvar)))
+        self.min_logvar = nn.Parameter(th.full((1, 1, self.out_dim), float(init_min_logvar)))
+        # Input normaliser, fitted on the buffer; buffers so that save/load restores it with the weights.
+        self.register_buffer("input_mean", th.zeros(1, self.in_dim))
+        self.register_buffer("input_std", th.ones(1, self.in_dim))
+        self.register_buffer("fitted", th.zeros((), dtype=th.bool))
+
+    def _init_weight(self, fan_in: int, fan_out: int) -> th.Tensor:
+        # Truncated normal with std 1/(2 sqrt(fan_in)), as PETS initialises its ensemble layers.
+        weight = th.empty(self.ensemble_size, fan_in, fan_out)
+        nn.init.trunc_normal_(weight, std=1.0 / (2.0 * math.sqrt(fan_in)), a=-2.0 / math.sqrt(fan_in), b=2.0 / math.sqrt(fan_in))
+        return weight
+
+    # ------------------------------------------------------------------ forward passes
+    def _bound_logvar(self, raw_logvar: th.Tensor, max_logvar: th.Tensor, min_logvar: th.Tensor) -> th.Tensor:
+        logvar = max_logvar - F.softplus(max_logvar - raw_logvar)
+        return min_logvar + F.softplus(logvar - min_logvar)
+
+    def forward(self, normalized_inputs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """Mean and bounded log-variance for inputs already normalised, shape ``(M, N, in)``."""
+        act = _ACTIVATIONS[self.activation]
+        hidden = normalized_inputs
+        n_layers = len(self.weights)
+        for i, (weight, bias) in enumerate(zip(self.weights, self.biases)):
+            hidden = th.baddbmm(bias, hidden, weight)
+            if i < n_layers - 1:
+                hidden = act(hidden)
+        mean, raw_logvar = hidden.split(self.out_dim, dim=-1)
+        return mean, self._bound_logvar(raw_logvar, self.max_logvar, self.min_logvar)
+
+    def normalize(self, obs: th.Tensor, action: th.Tensor) -> th.Tensor:
+        return (th.cat([obs, action], dim=-1) - self.input_mean) / self.input_std
+
+    def predict(self, obs: th.Tensor, action: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """Every member's Gaussian for the same rows: ``(N, obs)``, ``(N, act)`` -> mean, logvar ``(M, N, out)``."""
+        inputs = self.normalize(obs, action).unsqueeze(0).expand(self.ensemble_size, -1, -1)
+        return self(inputs)
+
+    def uncertainty(self, obs: th.Tensor, action: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """Epistemic and aleatoric standard deviations per row and output, each ``(N, out)``.
+
+        Epistemic: the spread of the members' means (their disagreement); aleatoric: the mean of the members'
+        own predicted standard deviations (Sec. III-C).
+        """
+        mean, logvar = self.predict(obs, action)
+        epistemic = mean.std(dim=0, unbiased=False) if self.ensemble_size > 1 else th.zeros_like(mean[0])
+        aleatoric = th.exp(0.5 * logvar).mean(dim=0)
+        return epistemic, aleatoric
+
+    def planning_weights(self, member_index: th.Tensor, dtype: th.dtype = th.float32) -> PlanningWeights:
+        """Weights for rollouts, one group per entry of ``member_index`` (shape ``(G,)``).
+
+        The input normaliser is folded into the first layer, which is exact:
+        ``((x - m) / s) W + b = x (W / s^T) + (b - (m / s) W)``.
+        """
+        with th.no_grad():
+            w0 = self.weights[0][member_index]
+            b0 = self.biases[0][member_index]
+            inv_std = (1.0 / self.input_std).reshape(1, -1, 1)
+            folded_w0 = w0 * inv_std
+            folded_b0 = b0 - th.matmul((self.input_mean / self.input_std).unsqueeze(0), w0)
+            weights = [folded_w0] + [w[member_index] for w in list(self.weights)[1:]]
+            biases = [folded_b0] + [b[member_index] for b in list(self.biases)[1:]]
+            weights = [w.to(dtype).contiguous() for w in weights]
+            biases = [b.to(dtype).contiguous() for b in biases]
+            return PlanningWeights(
+                weights=weights,
+                biases=biases,
+                min_logvar=self.min_logvar.detach().clone(),
+                max_logvar=self.max_logvar.detach().clone(),
+                activation=self.activation,
+                dtype=dtype,
+            )
+
+    def rollout_step(self, pw: PlanningWeights, raw_inputs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """One model call on raw ``(obs, action)`` rows grouped ``(G, R, in)`` with prepared weights."""
+        act = _ACTIVATIONS[pw.activation]
+        hidden = raw_inputs.to(pw.dtype)
+        n_layers = len(pw.weights)
+        for i, (weight, bias) in enumerate(zip(pw.weights, pw.biases)):
+            if hidden.shape[0] == 1:
+                # One group (Thompson sampling with one env): a plain matrix product, no batch dimension.
+                hidden = th.addmm(bias[0], hidden[0], weight[0]).unsqueeze(0)
+            else:
+                hidden = th.baddbmm(bias, hidden, weight)
+            if i < n_layers - 1:
+                hidden = act(hidden)
+        mean, raw_logvar = hidden.float().split(self.out_dim, dim=-1)
+        return mean, self._bound_logvar(raw_logvar, pw.max_logvar, pw.min_logvar)
+
+    # ------------------------------------------------------------------ training
+    def fit_normalizer(self, obs: np.ndarray, actions: np.ndarray) -> None:
+        inputs = np.concatenate([obs, actions], axis=-1).astype(np.float64)
+        mean = inputs.mean(axis=0, keepdims=True)
+        std = inputs.std(axis=0, keepdims=True)
+        # Constant inputs (e.g. a fixed goal) would divide by zero: leave them unscaled.
+        std = np.where(std < 1e-6, 1.0, std)
+        self.input_mean.copy_(th.as_tensor(mean, dtype=th.float32))
+        self.input_std.copy_(th.as_tensor(std, dtype=th.float32))
+
+    def loss(
+        self, normalized_inputs: th.Tensor, targets: th.Tensor, loss_type: str = "nll"
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """Training loss summed over members, and the per-member MSE. Shapes ``(M, B, in)``, ``(M, B, out)``."""
+        mean, logvar = self(normalized_inputs)
+        sq_err = (mean - targets) ** 2
+        mse_per_member = sq_err.mean(dim=(1, 2))
+        if loss_type == "mse":
+            # Eq. 2 (the 1/2 factor does not change the minimiser).
+            return 0.5 * sq_err.mean(dim=(1, 2)).sum(), mse_per_member
+        # Eq. 5: Gaussian NLL without constants, averaged over data and output dims, summed over members.
+        nll = (0.5 * logvar + 0.5 * sq_err * th.exp(-logvar)).mean(dim=(1, 2)).sum()
+        # PETS' small pull of the soft bounds towards each other keeps them tight around the data.
+        bound_reg = 0.01 * (self.max_logvar.sum() - self.min_logvar.sum())
+        return nll + bound_reg, mse_per_member
+
+    def fit(
+        self,
+        obs: np.ndarray,
+        actions: np.ndarray,
+        next_obs: np.ndarray,
+        rewards: np.ndarray | None = None,
+        optimizer: th.optim.Optimizer | None = None,
+        epochs: int = 50,
+        batch_size: int = 256,
+        learning_rate: float = 1e-3,
+        weight_decay: float = 5e-5,
+        holdout_ratio: float = 0.1,
+        patience: int = 5,
+        loss_type: str = "nll",
+        bootstrap: bool = True,
+        max_holdout: int = 5000,
+        rng: np.random.Generator | None = None,
+    ) -> FitReport:
+        """Fit all members on the transitions, with a held-out split and early stopping.
+
+        Each member trains on its own bootstrap resample of the training split (epistemic diversity beyond
+        random initialisation); all members step together, one batched forward/backward per minibatch.
+        Early stopping keeps, per member, the weights of its best holdout MSE epoch.
+
+        :param obs: ``(N, obs_dim)`` raw observations
+        :param actions: ``(N, action_dim)``
+        :param next_obs: ``(N, obs_dim)``; the target is ``next_obs - obs`` (Eq. 1)
+        :param rewards: ``(N,)``; required when the ensemble learns the reward
+        :param optimizer: optimizer over this module's parameters, kept by the caller across refits
+        :param epochs: maximum passes over the training split
+        :param holdout_ratio: fraction of transitions held out for validation and early stopping
+        :param patience: epochs without a >1% holdout improvement of any member before stopping
+        :param loss_type: ``"nll"`` (Eq. 5) or ``"mse"`` (Eq. 2)
+        """
+        if loss_type not in ("nll", "mse"):
+            raise ValueError(f"loss_type must be 'nll' or 'mse', got {loss_type!r}")
+        if self.learn_reward and rewards is None:
+            raise ValueError("This ensemble learns the reward, so fit() needs rewards")
+        start = time.perf_counter()
+        rng = rng if rng is not None else np.random.default_rng()
+        device = self.input_mean.device
+        n = len(obs)
+        if n < 2:
+            raise ValueError(f"fit() needs at least 2 transitions, got {n}")
+        targets_np = next_obs - obs
+        if self.learn_reward:
+            assert rewards is not None
+            targets_np = np.concatenate([targets_np, rewards.reshape(-1, 1)], axis=-1)
+        self.fit_normalizer(obs, actions)
+
+        permutation = rng.permutation(n)
+        n_holdout = min(int(n * holdout_ratio), max_holdout) if n >= 10 else 0
+        holdout_idx, train_idx = permutation[:n_holdout], permutation[n_holdout:]
+        inputs = self.normalize(th.as_tensor(obs, dtype=th.float32, device=device), th.as_tensor(actions, dtype=th.float32, device=device))
+        targets = th.as_tensor(targets_np, dtype=th.float32, device=device)
+        train_idx_t = th.as_tensor(train_idx, device=device)
+        holdout_in = inputs[holdout_idx].unsqueeze(0).expand(self.ensemble_size, -1, -1)
+        holdout_out = targets[holdout_idx].unsqueeze(0).expand(self.ensemble_size, -1, -1)
+
+        n_train = len(train_idx)
+        if bootstrap and self.ensemble_size > 1:
+            member_rows = th.as_tensor(rng.integers(0, n_train, size=(self.ensemble_size, n_train)), device=device)
+        else:
+            member_rows = th.arange(n_train, device=device).unsqueeze(0).repeat(self.ensemble_size, 1)
+
+        if optimizer is None:
+            optimizer = th.optim.Adam(self.parameters(), lr=learning_rate, weight_decay=weight_decay)
+        for group in optimizer.param_groups:
+            group["lr"] = learning_rate
+
+        def holdout_scores() -> th.Tensor:
+            with th.no_grad():
+                if n_holdout == 0:
+                    return self.loss(inputs[train_idx_t].unsqueeze(0).expand(self.ensemble_size, -1, -1),
+                                     targets[train_idx_t].unsqueeze(0).expand(self.ensemble_size, -1, -1), loss_type)[1]
+                return self.loss(holdout_in, holdout_out, loss_type)[1]
+
+        best_scores = holdout_scores()
+        best_state = copy.deepcopy(self.state_dict())
+        best_epoch = [0] * self.ensemble_size
+        epochs_since_improvement = 0
+        epoch_losses: list[float] = []
+        epochs_run = 0
+        for epoch in range(epochs):
+            shuffled = member_rows[:, th.randperm(n_train, device=device)]
+            batch_losses = []
+            for start_col in range(0, n_train, batch_size):
+                rows = train_idx_t[shuffled[:, start_col:start_col + batch_size]]
+                loss, _ = self.loss(inputs[rows], targets[rows], loss_type)
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                optimizer.step()
+                batch_losses.append(loss.detach())
+            epochs_run = epoch + 1
+            epoch_losses.append(float(th.stack(batch_losses).mean()) / self.ensemble_size)
+            scores = holdout_scores()
+            improved = (best_scores - scores) / best_scores.clamp_min(1e-12) > 0.01
+            if bool(improved.any()):
+                epochs_since_improvement = 0
+                state = self.state_dict()
+                for m in th.nonzero(improved).flatten().tolist():
+                    best_epoch[m] = epochs_run
+                    for key in best_state:
+                        if key.startswith(("weights.", "biases.")):
+                            best_state[key][m] = state[key][m].detach().clone()
+                best_scores = th.where(improved, scores, best_scores)
+            else:
+                epochs_since_improvement += 1
+            if epochs_since_improvement >= patience:
+                break
+        # Shared parameters (logvar bounds, normaliser) keep their last values; each member its best epoch.
+        state = self.state_dict()
+        for key in best_state:
+            if key.startswith(("weights.", "biases.")):
+                state[key].copy_(best_state[key])
+        self.fitted.fill_(True)
+
+        with th.no_grad():
+            eval_in = holdout_in if n_holdout > 0 else inputs[train_idx_t].unsqueeze(0).expand(self.ensemble_size, -1, -1)
+            eval_out = holdout_out if n_holdout > 0 else targets[train_idx_t].unsqueeze(0).expand(self.ensemble_size, -1, -1)
+            mean, logvar = self(eval_in)
+            mse = float(((mean - eval_out) ** 2).mean())
+            nll = float((0.5 * logvar + 0.5 * (mean - eval_out) ** 2 * th.exp(-logvar) + 0.5 * math.log(2 * math.pi)).mean())
+            epistemic = float(mean.std(dim=0, unbiased=False).mean()) if self.ensemble_size > 1 else 0.0
+            aleatoric = float(th.exp(0.5 * logvar).mean())
+        return FitReport(
+            train_loss=epoch_losses[-1] if epoch_losses else float("nan"),
+            holdout_mse=mse,
+            holdout_nll=nll,
+            epistemic_std=epistemic,
+            aleatoric_std=aleatoric,
+            epochs=epochs_run,
+            n_train=n_train,
+            n_holdout=n_holdout,
+            seconds=time.perf_counter() - start,
+            best_epoch_per_member=best_epoch,
+        )

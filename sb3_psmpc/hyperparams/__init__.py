@@ -1,0 +1,38 @@
+"""Per-env hyperparameters in RL Zoo format (``psmpc.yml``), tuned to run fast on a 2-core CPU."""
+
+from __future__ import annotations
+
+from importlib import resources
+from typing import Any
+
+import yaml
+
+__all__ = ["load_hyperparams", "available_envs"]
+
+# Keys of an RL Zoo entry that are not constructor arguments.
+_NON_KWARGS = ("n_timesteps", "policy", "n_envs", "normalize", "env_wrapper")
+
+
+def _read(algo: str) -> dict[str, dict[str, Any]]:
+    text = resources.files(__package__).joinpath(f"{algo}.yml").read_text()
+    return yaml.safe_load(text)
+
+
+def available_envs(algo: str = "psmpc") -> list[str]:
+    """Env ids that have a tuned entry."""
+    return sorted(_read(algo))
+
+
+def load_hyperparams(env_id: str, algo: str = "psmpc", with_meta: bool = False) -> dict[str, Any]:
+    """Constructor kwargs of ``PSMPC`` for ``env_id`` from ``psmpc.yml``.
+
+    :param env_id: a gymnasium id with an entry in the file
+    :param with_meta: also return the RL Zoo keys that are not kwargs (``n_timesteps``, ``policy``)
+    """
+    table = _read(algo)
+    if env_id not in table:
+        raise KeyError(f"No {algo} hyperparameters for {env_id!r}; available: {sorted(table)}")
+    entry = dict(table[env_id])
+    if with_meta:
+        return entry
+    return {k: v for k, v in entry.items() if k not in _NON_KWARGS}

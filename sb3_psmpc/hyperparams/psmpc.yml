@@ -1,0 +1,134 @@
+# PSMPC hyperparameters in RL Zoo format, tuned for speed on a 2-core CPU (see docs/benchmarks.md).
+# The class defaults are PETS' (5 x 4x200 SiLU, population 500, 50 elites, 5 iterations, horizon 30,
+# 20 particles); these entries trade planner size for wall-clock at the budgets of the benchmarks.
+Pendulum-v1:
+  n_timesteps: 2000
+  policy: MlpPolicy
+  ensemble_size: 5
+  horizon: 20
+  population_size: 200
+  num_elites: 20
+  cem_iterations: 3
+  num_particles: 5
+  learning_starts: 200
+  train_freq: 1
+  model_epochs: 40
+  batch_size: 128
+  policy_kwargs:
+    net_arch: [128, 128, 128]
+
+MountainCarContinuous-v0:
+  n_timesteps: 5000
+  policy: MlpPolicy
+  horizon: 30
+  population_size: 200
+  num_elites: 20
+  cem_iterations: 3
+  num_particles: 5
+  learning_starts: 999
+  model_epochs: 40
+  batch_size: 128
+  policy_kwargs:
+    net_arch: [128, 128, 128]
+
+InvertedPendulum-v5:
+  n_timesteps: 3000
+  policy: MlpPolicy
+  horizon: 15
+  population_size: 200
+  num_elites: 20
+  cem_iterations: 3
+  num_particles: 5
+  learning_starts: 200
+  train_freq: 1
+  model_epochs: 40
+  batch_size: 128
+  policy_kwargs:
+    net_arch: [128, 128, 128]
+
+Reacher-v5:
+  n_timesteps: 5000
+  policy: MlpPolicy
+  horizon: 15
+  population_size: 200
+  num_elites: 20
+  cem_iterations: 3
+  num_particles: 5
+  learning_starts: 250
+  train_freq: 2
+  model_epochs: 40
+  batch_size: 128
+  policy_kwargs:
+    net_arch: [200, 200, 200]
+
+Pusher-v5:
+  n_timesteps: 10000
+  policy: MlpPolicy
+  horizon: 20
+  population_size: 300
+  num_elites: 30
+  cem_iterations: 3
+  num_particles: 5
+  learning_starts: 500
+  train_freq: 2
+  model_epochs: 40
+  batch_size: 256
+  policy_kwargs:
+    net_arch: [200, 200, 200]
+
+HalfCheetah-v5:
+  n_timesteps: 50000
+  policy: MlpPolicy
+  horizon: 15
+  population_size: 200
+  num_elites: 20
+  cem_iterations: 3
+  num_particles: 5
+  learning_starts: 1000
+  train_freq: 1
+  model_epochs: 20
+  batch_size: 256
+  policy_kwargs:
+    net_arch: [200, 200, 200, 200]
+
+Hopper-v5:
+  n_timesteps: 50000
+  policy: MlpPolicy
+  horizon: 15
+  population_size: 200
+  num_elites: 20
+  cem_iterations: 3
+  num_particles: 5
+  learning_starts: 1000
+  model_epochs: 20
+  batch_size: 256
+  policy_kwargs:
+    net_arch: [200, 200, 200, 200]
+
+Walker2d-v5:
+  n_timesteps: 50000
+  policy: MlpPolicy
+  horizon: 15
+  population_size: 200
+  num_elites: 20
+  cem_iterations: 3
+  num_particles: 5
+  learning_starts: 1000
+  model_epochs: 20
+  batch_size: 256
+  policy_kwargs:
+    net_arch: [200, 200, 200, 200]
+
+Swimmer-v5:
+  n_timesteps: 20000
+  policy: MlpPolicy
+  horizon: 20
+  population_size: 200
+  num_elites: 20
+  cem_iterations: 3
+  num_particles: 5
+  learning_starts: 1000
+  model_epochs: 20
+  batch_size: 256
+  policy_kwargs:
+    net_arch: [200, 200, 200]

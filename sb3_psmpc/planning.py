@@ -1,0 +1,461 @@
+"""Model-predictive control over a learned ensemble (paper Sec. III-B, III-D; Algorithm 1, Eq. 3 and 6).
+
+Two pieces behind small interfaces:
+
+* :class:`TrajectoryEvaluator` scores candidate action sequences by propagating particles through the
+  ensemble: one model call per horizon step for all envs x candidates x particles.
+* Optimizers (:class:`CEMOptimizer`, :class:`ICEMOptimizer`, :class:`RandomShootingOptimizer`) search over
+  action sequences given only an objective ``samples (E, N, H, A) -> returns (E, N)`` and the action bounds.
+
+:class:`Planner` ties them together as a pure function of (weights, observation, plan state, rng): the warm-start
+plan travels in the state, so the caller (SB3's ``predict``) owns all memory between steps.
+
+This module knows nothing of SB3 or gymnasium: it gets bounds as arrays and rewards as callables.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch as th
+
+from sb3_psmpc.dynamics import ProbabilisticEnsemble
+
+__all__ = [
+    "PROPAGATIONS",
+    "OPTIMIZERS",
+    "TrajectoryEvaluator",
+    "CEMOptimizer",
+    "ICEMOptimizer",
+    "RandomShootingOptimizer",
+    "Planner",
+    "PlanResult",
+    "make_optimizer",
+]
+
+RewardFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
+Objective = Callable[[th.Tensor], th.Tensor]
+
+#: ``ts1``: each particle re-draws its member every step; ``tsinf``: each particle keeps one member for the whole
+#: horizon; ``expectation``: every member's mean, averaged (deterministic); ``fixed``: all particles through one
+#: given member per env (what Thompson sampling plans with).
+PROPAGATIONS = ("ts1", "tsinf", "expectation", "fixed")
+OPTIMIZERS = ("cem", "icem", "random")
+
+
+class TrajectoryEvaluator:
+    """Expected return of action sequences under the ensemble, estimated with particles (Sec. III-D).
+
+    :param ensemble: the dynamics model
+    :param reward_fn: batched ``(obs, action, next_obs) -> (rows,)``; ignored when the ensemble learns the reward
+    :param termination_fn: batched ``(obs, action, next_obs) -> (rows,) bool``, or ``None`` for no termination
+    :param num_particles: particles per candidate
+    :param propagation: one of :data:`PROPAGATIONS` (``fixed`` is chosen per call by passing members)
+    :param dtype: compute dtype of the rollout matmuls (``torch.float32`` or ``torch.bfloat16``)
+    """
+
+    def __init__(
+        self,
+        ensemble: ProbabilisticEnsemble,
+        reward_fn: RewardFn | None,
+        termination_fn: RewardFn | None = None,
+        num_particles: int = 20,
+        propagation: str = "tsinf",
+        dtype: th.dtype = th.float32,
+    ) -> None:
+        if propagation not in PROPAGATIONS:
+            raise ValueError(f"propagation must be one of {PROPAGATIONS}, got {propagation!r}")
+        if reward_fn is None and not ensemble.learn_reward:
+            raise ValueError("A reward_fn is needed unless the ensemble learns the reward")
+        if propagation in ("ts1", "tsinf") and num_particles % ensemble.ensemble_size != 0:
+            raise ValueError(
+                f"propagation={propagation!r} splits particles evenly over members: num_particles ({num_particles}) "
+                f"must be a multiple of ensemble_size ({ensemble.ensemble_size})"
+            )
+        self.ensemble = ensemble
+        self.reward_fn = reward_fn
+        self.termination_fn = termination_fn
+        self.num_particles = num_particles
+        self.propagation = propagation
+        self.dtype = dtype
+        self.model_evaluations = 0
+
+    def _check_reward(self, reward: th.Tensor, rows: int, what: str) -> th.Tensor:
+        if reward.shape != (rows,):
+            raise ValueError(
+                f"{what} must return a tensor of shape (batch,) = ({rows},) for inputs of shape ({rows}, dim); "
+                f"got shape {tuple(reward.shape)}"
+            )
+        return reward
+
+    def evaluate(
+        self,
+        obs: th.Tensor,
+        action_sequences: th.Tensor,
+        members: th.Tensor | None = None,
+        generator: th.Generator | None = None,
+    ) -> th.Tensor:
+        """Mean over particles of the summed rewards (Eq. 6), no reward after a predicted terminal state.
+
+        :param obs: ``(E, obs_dim)`` current observations, one per env
+        :param action_sequences: ``(E, N, H, A)`` candidates
+        :param members: ``(E,)`` member index per env for Thompson sampling; ``None`` uses :attr:`propagation`
+        :return: ``(E, N)`` estimated returns
+        """
+        n_envs, n_cand, horizon, act_dim = action_sequences.shape
+        obs_dim = obs.shape[-1]
+        ens = self.ensemble
+        n_particles = self.num_particles
+        mode = "fixed" if members is not None else self.propagation
+        if mode == "expectation":
+            n_particles = 1  # deterministic: more particles would all follow the same path
+        device = obs.device
+
+        # Rows are grouped (G, R): one group per member (ensemble modes) or per env (fixed member).
+        if mode == "fixed":
+            assert members is not None
+            n_groups, per_group = n_envs, n_cand * n_particles
+            pw = ens.planning_weights(members.to(device), self.dtype)
+            state = obs[:, None, :].expand(n_envs, per_group, obs_dim)
+        else:
+            n_groups = ens.ensemble_size
+            per_member = n_particles // n_groups if mode != "expectation" else n_particles
+            per_group = n_envs * n_cand * per_member
+            pw = ens.planning_weights(th.arange(n_groups, device=device), self.dtype)
+            state = obs[None, :, None, None, :].expand(n_groups if mode != "expectation" else 1, n_envs, n_cand, per_member,
+                                                       obs_dim)
+            state = state.reshape(state.shape[0], -1, obs_dim)
+        state = state.contiguous()
+        rows = state.shape[0] * state.shape[1]
+        # Preallocated model input: obs and action are written into it in place each step.
+        inputs = th.empty(state.shape[0], state.shape[1], obs_dim + act_dim, device=device)
+        returns = th.zeros(state.shape[0], state.shape[1], device=device)
+        alive = th.ones(state.shape[0], state.shape[1], dtype=th.bool, device=device)
+
+        for t in range(horizon):
+            actions_t = action_sequences[:, :, t, :]
+            if mode == "fixed":
+                actions_rows = actions_t.repeat_interleave(n_particles, dim=1)
+            else:
+                actions_rows = actions_t[None, :, :, None, :].expand(state.shape[0], n_envs, n_cand, per_member, act_dim)
+                actions_rows = actions_rows.reshape(state.shape[0], -1, act_dim)
+            if mode == "ts1":
+                state, returns, alive = self._shuffle_members(state, returns, alive, n_envs, n_cand, generator)
+            inputs[..., :obs_dim] = state
+            inputs[..., obs_dim:] = actions_rows
+            if mode == "expectation":
+                mean, _ = ens.rollout_step(pw, inputs.expand(n_groups, -1, -1))
+                mean = mean.mean(dim=0, keepdim=True)
+                sample = mean
+            else:
+                mean, logvar = ens.rollout_step(pw, inputs)
+                noise = th.randn(mean.shape, generator=generator, device=device)
+                sample = mean + th.exp(0.5 * logvar) * noise
+            next_state = state + sample[..., :obs_dim]
+            flat_obs, flat_act, flat_next = state.reshape(rows, obs_dim), actions_rows.reshape(rows, act_dim), next_state.reshape(
+                rows, obs_dim)
+            if ens.learn_reward:
+                reward = mean[..., obs_dim].reshape(rows)
+            else:
+                assert self.reward_fn is not None
+                reward = self._check_reward(self.reward_fn(flat_obs, flat_act, flat_next), rows, "reward_fn")
+            returns = returns + th.where(alive, reward.reshape(alive.shape), th.zeros((), device=device))
+            if self.termination_fn is not None:
+                done = self._check_reward(self.termination_fn(flat_obs, flat_act, flat_next), rows, "termination_fn")
+                alive = alive & ~done.reshape(alive.shape).bool()
+            state = next_state
+        self.model_evaluations += rows * horizon * (n_groups if mode == "expectation" else 1)
+
+        returns = th.nan_to_num(returns, nan=-1e10, posinf=-1e10, neginf=-1e10)
+        if mode == "fixed":
+            return returns.reshape(n_envs, n_cand, n_particles).mean(dim=-1)
+        return returns.reshape(returns.shape[0], n_envs, n_cand, -1).mean(dim=(0, 3))
+
+    def _shuffle_members(
+        self, state: th.Tensor, returns: th.Tensor, alive: th.Tensor, n_envs: int, n_cand: int, generator: th.Generator | None
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        """TS1: give every particle of a candidate a fresh random member by permuting it among member groups.
+
+        Only the mean over a candidate's particles is used, so moving a particle (with its return so far)
+        to another member's group is the same as re-drawing its member.
+        """
+        n_members = state.shape[0]
+        obs_dim = state.shape[-1]
+        per_member = state.shape[1] // (n_envs * n_cand)
+        packed = th.cat([state, returns.unsqueeze(-1), alive.unsqueeze(-1).to(state.dtype)], dim=-1)
+        # (M, E, N, K, D) -> (E, N, M*K, D): all particles of one candidate side by side.
+        packed = packed.reshape(n_members, n_envs, n_cand, per_member, -1).permute(1, 2, 0, 3, 4)
+        packed = packed.reshape(n_envs, n_cand, n_members * per_member, -1)
+        keys = th.rand(n_envs, n_cand, n_members * per_member, generator=generator, device=state.device)
+        perm = keys.argsort(dim=-1)
+        packed = packed.gather(2, perm.unsqueeze(-1).expand_as(packed))
+        packed = packed.reshape(n_envs, n_cand, n_members, per_member, -1).permute(2, 0, 1, 3, 4)
+        packed = packed.reshape(n_members, -1, packed.shape[-1])
+        return packed[..., :obs_dim].contiguous(), packed[..., obs_dim], packed[..., obs_dim + 1] > 0.5
+
+
+@dataclass
+class PlanResult:
+    """What an optimizer hands back: the plan to act on and the state to warm-start the next call."""
+
+    solution: th.Tensor  # (E, H, A): the first action is executed
+    next_mean: th.Tensor  # (E, H, A): the distribution mean to shift into the next call
+    kept_elites: th.Tensor  # (E, K, H, A): elites carried to the next call (iCEM); K may be 0
+
+
+def _clip(x: th.Tensor, low: th.Tensor, high: th.Tensor) -> th.Tensor:
+    return th.maximum(th.minimum(x, high), low)
+
+
+class CEMOptimizer:
+    """Cross-entropy method over action sequences (Algorithm 1), PETS-style.
+
+    Samples from a Gaussian truncated at two standard deviations whose variance is shrunk near the bounds, so
+    every sample is feasible; refits the Gaussian to the elites with smoothing ``alpha``; returns the mean of
+    the last iteration's elites.
+
+    :param population_size: candidates per iteration ``n``
+    :param num_elites: elites refitted each iteration
+    :param iterations: CEM iterations ``l``
+    :param alpha: weight of the old mean/variance in the refit (PETS: 0.1)
+    """
+
+    def __init__(self, population_size: int = 500, num_elites: int = 50, iterations: int = 5, alpha: float = 0.1) -> None:
+        if not 0 < num_elites <= population_size:
+            raise ValueError(f"num_elites must be in (0, population_size={population_size}], got {num_elites}")
+        self.population_size = population_size
+        self.num_elites = num_elites
+        self.iterations = iterations
+        self.alpha = alpha
+
+    def optimize(
+        self,
+        objective: Objective,
+        init_mean: th.Tensor,
+        low: th.Tensor,
+        high: th.Tensor,
+        kept_elites: th.Tensor | None = None,
+        generator: th.Generator | None = None,
+    ) -> PlanResult:
+        mean = init_mean.clone()
+        var = ((high - low) ** 2 / 16.0).expand_as(mean).clone()
+        n_envs, horizon, act_dim = mean.shape
+        elite_mean = mean
+        for _ in range(self.iterations):
+            # Shrink the variance where the mean is near a bound so that mean +- 2 std stays feasible.
+            bound_var = th.minimum(((mean - low) / 2.0) ** 2, ((high - mean) / 2.0) ** 2)
+            std = th.sqrt(th.minimum(bound_var, var))
+            noise = th.randn(n_envs, self.population_size, horizon, act_dim, generator=generator, device=mean.device)
+            samples = _clip(mean[:, None] + std[:, None] * noise.clamp_(-2.0, 2.0), low, high)
+            values = objective(samples)
+            elite_idx = values.topk(self.num_elites, dim=1).indices
+            elites = samples.gather(1, elite_idx[:, :, None, None].expand(-1, -1, horizon, act_dim))
+            elite_mean = elites.mean(dim=1)
+            elite_var = elites.var(dim=1, unbiased=False)
+            mean = self.alpha * mean + (1.0 - self.alpha) * elite_mean
+            var = self.alpha * var + (1.0 - self.alpha) * elite_var
+        empty = mean.new_zeros(n_envs, 0, horizon, act_dim)
+        return PlanResult(solution=elite_mean, next_mean=mean, kept_elites=empty)
+
+
+def colored_noise(
+    beta: float, shape: tuple[int, ...], horizon: int, generator: th.Generator | None = None, device: th.device | str = "cpu"
+) -> th.Tensor:
+    """Gaussian noise with power spectrum ``1/f^beta`` along a time axis of length ``horizon``, unit variance.
+
+    Returns shape ``(*shape[:-1], horizon, shape[-1])``: time is the second-last axis. ``beta=0`` is white noise,
+    ``beta=2`` red (Brownian-like) noise (iCEM, Pinneri et al. 2020, Sec. 3.1).
+    """
+    *lead, act_dim = shape
+    freqs = th.fft.rfftfreq(horizon, device=device)
+    freqs[0] = 1.0 / horizon  # the DC term gets the lowest non-zero frequency's weight instead of infinity
+    scale = freqs ** (-beta / 2.0)
+    n_freq = freqs.shape[0]
+    real = th.randn(*lead, act_dim, n_freq, generator=generator, device=device)
+    imag = th.randn(*lead, act_dim, n_freq, generator=generator, device=device)
+    spectrum = (real + 1j * imag) * scale
+    signal = th.fft.irfft(spectrum, n=horizon, dim=-1)
+    signal = signal / signal.std(dim=-1, keepdim=True).clamp_min(1e-8)
+    return signal.transpose(-1, -2).contiguous()
+
+
+class ICEMOptimizer:
+    """Improved CEM (Pinneri et al. 2020): coloured noise, decaying population, elites kept and shifted.
+
+    :param population_size: candidates in the first iteration
+    :param num_elites: elites per iteration
+    :param iterations: iterations per planning call
+    :param beta: exponent of the noise spectrum ``1/f^beta`` along time (iCEM: 2-3 for most tasks)
+    :param population_decay: the population of iteration ``i`` is ``population_size * decay^-i`` (at least ``2 K``)
+    :param keep_elites_fraction: fraction of elites carried to the next iteration, and shifted to the next call
+    :param alpha: momentum of the mean/std refit
+    :param init_std: initial std as a fraction of the half-range of the action bounds
+    """
+
+    def __init__(
+        self,
+        population_size: int = 500,
+        num_elites: int = 50,
+        iterations: int = 3,
+        beta: float = 2.5,
+        population_decay: float = 1.25,
+        keep_elites_fraction: float = 0.3,
+        alpha: float = 0.1,
+        init_std: float = 0.5,
+    ) -> None:
+        if not 0 < num_elites <= population_size:
+            raise ValueError(f"num_elites must be in (0, population_size={population_size}], got {num_elites}")
+        self.population_size = population_size
+        self.num_elites = num_elites
+        self.iterations = iterations
+        self.beta = beta
+        self.population_decay = population_decay
+        self.keep_elites_fraction = keep_elites_fraction
+        self.alpha = alpha
+        self.init_std = init_std
+
+    def population_at(self, iteration: int) -> int:
+        return max(int(self.population_size * self.population_decay ** (-iteration)), 2 * self.num_elites)
+
+    def optimize(
+        self,
+        objective: Objective,
+        init_mean: th.Tensor,
+        low: th.Tensor,
+        high: th.Tensor,
+        kept_elites: th.Tensor | None = None,
+        generator: th.Generator | None = None,
+    ) -> PlanResult:
+        n_envs, horizon, act_dim = init_mean.shape
+        device = init_mean.device
+        mean = init_mean.clone()
+        std = (self.init_std * (high - low) / 2.0).expand_as(mean).clone()
+        n_keep = int(round(self.keep_elites_fraction * self.num_elites))
+        carried = kept_elites if kept_elites is not None and kept_elites.shape[1] > 0 else None
+        best_value = th.full((n_envs,), -math.inf, device=device)
+        best_seq = mean.clone()
+        elites = mean.new_zeros(n_envs, 0, horizon, act_dim)
+        for it in range(self.iterations):
+            pop = self.population_at(it)
+            noise = colored_noise(self.beta, (n_envs, pop, act_dim), horizon, generator, device)
+            samples = _clip(mean[:, None] + std[:, None] * noise, low, high)
+            extra = []
+            if carried is not None:
+                extra.append(carried[:, :n_keep])
+            if it == self.iterations - 1:
+                extra.append(mean[:, None])  # iCEM adds the mean itself on the last iteration
+            if extra:
+                samples = th.cat([samples, *extra], dim=1)
+            values = objective(samples)
+            k = min(self.num_elites, samples.shape[1])
+            top = values.topk(k, dim=1)
+            elites = samples.gather(1, top.indices[:, :, None, None].expand(-1, -1, horizon, act_dim))
+            better = top.values[:, 0] > best_value
+            best_value = th.where(better, top.values[:, 0], best_value)
+            best_seq = th.where(better[:, None, None], elites[:, 0], best_seq)
+            mean = self.alpha * mean + (1.0 - self.alpha) * elites.mean(dim=1)
+            std = self.alpha * std + (1.0 - self.alpha) * elites.std(dim=1, unbiased=False)
+            carried = elites
+        # Shift the kept elites one step in time for the next call; their last step is a fresh random action.
+        kept = elites[:, :n_keep]
+        tail = low + (high - low) * th.rand(n_envs, kept.shape[1], 1, act_dim, generator=generator, device=device)
+        shifted = th.cat([kept[:, :, 1:], tail], dim=2)
+        return PlanResult(solution=best_seq, next_mean=mean, kept_elites=shifted)
+
+
+class RandomShootingOptimizer:
+    """Random shooting: uniform candidates, the best one wins (the baseline of Nagabandi et al.)."""
+
+    def __init__(self, population_size: int = 1000) -> None:
+        self.population_size = population_size
+
+    def optimize(
+        self,
+        objective: Objective,
+        init_mean: th.Tensor,
+        low: th.Tensor,
+        high: th.Tensor,
+        kept_elites: th.Tensor | None = None,
+        generator: th.Generator | None = None,
+    ) -> PlanResult:
+        n_envs, horizon, act_dim = init_mean.shape
+        uniform = th.rand(n_envs, self.population_size, horizon, act_dim, generator=generator, device=init_mean.device)
+        samples = low + (high - low) * uniform
+        values = objective(samples)
+        best = values.argmax(dim=1)
+        solution = samples[th.arange(n_envs, device=init_mean.device), best]
+        return PlanResult(solution=solution, next_mean=solution, kept_elites=init_mean.new_zeros(n_envs, 0, horizon, act_dim))
+
+
+Optimizer = CEMOptimizer | ICEMOptimizer | RandomShootingOptimizer
+
+
+def make_optimizer(
+    name: str, population_size: int, num_elites: int, iterations: int, alpha: float = 0.1, **kwargs: float
+) -> Optimizer:
+    """Build an optimizer by name: ``"cem"``, ``"icem"`` or ``"random"``."""
+    if name == "cem":
+        return CEMOptimizer(population_size, num_elites, iterations, alpha)
+    if name == "icem":
+        return ICEMOptimizer(population_size, num_elites, iterations, alpha=alpha, **kwargs)  # type: ignore[arg-type]
+    if name == "random":
+        return RandomShootingOptimizer(population_size)
+    raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {name!r}")
+
+
+class Planner:
+    """MPC: plan a horizon of actions with an optimizer over the evaluator, act on the first (Algorithm 1).
+
+    :param evaluator: scores action sequences under the model
+    :param optimizer: searches over them
+    :param action_low: lower action bounds ``(A,)``
+    :param action_high: upper action bounds ``(A,)``
+    :param horizon: planning horizon ``h``
+    """
+
+    def __init__(
+        self,
+        evaluator: TrajectoryEvaluator,
+        optimizer: Optimizer,
+        action_low: th.Tensor,
+        action_high: th.Tensor,
+        horizon: int,
+    ) -> None:
+        self.evaluator = evaluator
+        self.optimizer = optimizer
+        self.action_low = action_low
+        self.action_high = action_high
+        self.horizon = horizon
+
+    def initial_mean(self, n_envs: int) -> th.Tensor:
+        mid = (self.action_low + self.action_high) / 2.0
+        return mid.expand(n_envs, self.horizon, -1).clone()
+
+    def shift(self, mean: th.Tensor) -> th.Tensor:
+        """Warm start: drop the executed step, append the middle of the bounds."""
+        mid = ((self.action_low + self.action_high) / 2.0).expand(mean.shape[0], 1, -1)
+        return th.cat([mean[:, 1:], mid], dim=1)
+
+    @th.inference_mode()
+    def plan(
+        self,
+        obs: th.Tensor,
+        init_mean: th.Tensor,
+        kept_elites: th.Tensor | None = None,
+        members: th.Tensor | None = None,
+        generator: th.Generator | None = None,
+    ) -> PlanResult:
+        """Optimise action sequences for every env at once.
+
+        :param obs: ``(E, obs_dim)``
+        :param init_mean: ``(E, H, A)`` starting mean (already shifted by the caller)
+        :param members: ``(E,)`` member per env for Thompson sampling, or ``None``
+        """
+        low, high = self.action_low, self.action_high
+
+        def objective(samples: th.Tensor) -> th.Tensor:
+            return self.evaluator.evaluate(obs, samples, members, generator)
+
+        return self.optimizer.optimize(objective, init_mean, low, high, kept_elites, generator)

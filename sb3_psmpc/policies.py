@@ -1,0 +1,254 @@
+"""SB3 policies of PSMPC: the planning policy (owns the ensemble and the planner).
+
+:class:`MPCPolicy` is a :class:`~stable_baselines3.common.policies.BasePolicy` whose ``predict`` plans. Its
+``state`` (what SB3 passes back into ``predict``, as for sb3-contrib's recurrent policies) is a tuple of numpy
+arrays ``(plan_mean (E, H, A), member (E,), kept_elites (E, K, H, A))``: the warm-start plan, the ensemble member
+each env plans with under Thompson sampling (``-1``: the whole ensemble), and iCEM's carried elites. It is
+reset where ``episode_start`` is true, so ``evaluate_policy`` works unchanged.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.policies import BasePolicy
+
+from sb3_psmpc.dynamics import ProbabilisticEnsemble
+from sb3_psmpc.planning import PROPAGATIONS, Planner, TrajectoryEvaluator, make_optimizer
+
+__all__ = ["MPCPolicy", "PlanState"]
+
+PlanState = tuple[np.ndarray, np.ndarray, np.ndarray]
+TransitionFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
+
+#: Seed of the generator that deterministic planning draws its samples from: a fixed seed makes the action a
+#: pure function of the weights, the observation and the state.
+DETERMINISTIC_SEED = 0
+
+_DTYPES = {"float32": th.float32, "bfloat16": th.bfloat16}
+
+
+class MPCPolicy(BasePolicy):
+    """Model-predictive control with a probabilistic ensemble, as an SB3 policy.
+
+    :param observation_space: a flat ``Box``
+    :param action_space: a ``Box`` with finite bounds
+    :param lr_schedule: unused (kept for SB3's policy signature); the model's rate is ``model_learning_rate``
+    :param net_arch: hidden widths of each ensemble member (PETS: ``[200, 200, 200, 200]``)
+    :param activation: activation of the members (``"silu"`` is PETS' swish)
+    :param ensemble_size: members ``M``
+    :param learn_reward: the ensemble also predicts the reward (for envs whose reward is not known)
+    :param reward_fn: batched ``(obs, action, next_obs) -> (N,)`` reward used by the planner
+    :param termination_fn: batched ``(obs, action, next_obs) -> (N,)`` bool, or ``None``
+    :param horizon: planning horizon
+    :param population_size: candidates per optimizer iteration
+    :param num_elites: elites per iteration
+    :param cem_iterations: optimizer iterations per action
+    :param num_particles: particles per candidate
+    :param propagation: how particles use members when not Thompson sampling: ``"tsinf"``, ``"ts1"``, ``"expectation"``
+    :param optimizer: ``"cem"``, ``"icem"`` or ``"random"``
+    :param optimizer_kwargs: extra arguments of the optimizer (e.g. iCEM's ``beta``)
+    :param alpha: CEM smoothing of mean and variance
+    :param planning_dtype: ``"float32"`` or ``"bfloat16"`` for the rollout matmuls
+    :param model_learning_rate: Adam rate of the ensemble
+    :param weight_decay: L2 weight decay of the ensemble
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        lr_schedule: Callable[[float], float] | None = None,
+        net_arch: list[int] | None = None,
+        activation: str = "silu",
+        ensemble_size: int = 5,
+        learn_reward: bool = False,
+        reward_fn: TransitionFn | None = None,
+        termination_fn: TransitionFn | None = None,
+        horizon: int = 30,
+        population_size: int = 500,
+        num_elites: int = 50,
+        cem_iterations: int = 5,
+        num_particles: int = 20,
+        propagation: str = "tsinf",
+        optimizer: str = "cem",
+        optimizer_kwargs: dict[str, Any] | None = None,
+        alpha: float = 0.1,
+        planning_dtype: str = "float32",
+        model_learning_rate: float = 1e-3,
+        weight_decay: float = 5e-5,
+    ) -> None:
+        super().__init__(observation_space, action_space)
+        assert isinstance(observation_space, spaces.Box) and isinstance(action_space, spaces.Box)
+        if propagation not in PROPAGATIONS or propagation == "fixed":
+            raise ValueError(f"propagation must be one of {[p for p in PROPAGATIONS if p != 'fixed']}, got {propagation!r}")
+        if planning_dtype not in _DTYPES:
+            raise ValueError(f"planning_dtype must be one of {sorted(_DTYPES)}, got {planning_dtype!r}")
+        self.net_arch = list(net_arch) if net_arch is not None else [200, 200, 200, 200]
+        self.activation = activation
+        self.ensemble_size = ensemble_size
+        self.learn_reward = learn_reward
+        self.reward_fn = reward_fn
+        self.termination_fn = termination_fn
+        self.horizon = horizon
+        self.population_size = population_size
+        self.num_elites = num_elites
+        self.cem_iterations = cem_iterations
+        self.num_particles = num_particles
+        self.propagation = propagation
+        self.optimizer_name = optimizer
+        self.optimizer_kwargs = dict(optimizer_kwargs or {})
+        self.alpha = alpha
+        self.planning_dtype = planning_dtype
+        self.model_learning_rate = model_learning_rate
+        self.weight_decay = weight_decay
+
+        self.obs_dim = int(np.prod(observation_space.shape))
+        self.action_dim = int(np.prod(action_space.shape))
+        self.ensemble = ProbabilisticEnsemble(
+            self.obs_dim, self.action_dim, ensemble_size, self.net_arch, activation, learn_reward=learn_reward
+        )
+        self.model_optimizer = th.optim.Adam(self.ensemble.parameters(), lr=model_learning_rate, weight_decay=weight_decay)
+        # Bounds move with .to(device) but are not weights: derived from the action space, not saved.
+        self.register_buffer("action_low", th.as_tensor(action_space.low, dtype=th.float32), persistent=False)
+        self.register_buffer("action_high", th.as_tensor(action_space.high, dtype=th.float32), persistent=False)
+        self.evaluator = TrajectoryEvaluator(
+            self.ensemble, reward_fn, termination_fn, num_particles, propagation, _DTYPES[planning_dtype]
+        )
+        self.planner = Planner(
+            self.evaluator,
+            make_optimizer(optimizer, population_size, num_elites, cem_iterations, alpha, **self.optimizer_kwargs),
+            self.action_low,
+            self.action_high,
+            horizon,
+        )
+        self.plan_seconds = 0.0
+        self.plan_calls = 0
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(
+            net_arch=self.net_arch,
+            activation=self.activation,
+            ensemble_size=self.ensemble_size,
+            learn_reward=self.learn_reward,
+            reward_fn=self.reward_fn,
+            termination_fn=self.termination_fn,
+            horizon=self.horizon,
+            population_size=self.population_size,
+            num_elites=self.num_elites,
+            cem_iterations=self.cem_iterations,
+            num_particles=self.num_particles,
+            propagation=self.propagation,
+            optimizer=self.optimizer_name,
+            optimizer_kwargs=self.optimizer_kwargs,
+            alpha=self.alpha,
+            planning_dtype=self.planning_dtype,
+            model_learning_rate=self.model_learning_rate,
+            weight_decay=self.weight_decay,
+        )
+        return data
+
+    def _apply(self, fn, recurse=True):  # type: ignore[no-untyped-def]
+        # Keep the planner's view of the bounds on the same device as the buffers after .to(device).
+        module = super()._apply(fn, recurse)
+        if hasattr(self, "planner"):
+            self.planner.action_low = self.action_low
+            self.planner.action_high = self.action_high
+        return module
+
+    # ------------------------------------------------------------------ planning
+    def initial_state(self, n_envs: int) -> PlanState:
+        mean = self.planner.initial_mean(n_envs).cpu().numpy()
+        members = np.full(n_envs, -1, dtype=np.int64)
+        elites = np.zeros((n_envs, 0, self.horizon, self.action_dim), dtype=np.float32)
+        return mean, members, elites
+
+    def _reset_where(self, state: PlanState, episode_start: np.ndarray | None) -> PlanState:
+        mean, members, elites = (np.array(s, copy=True) for s in state)
+        if episode_start is None:
+            return mean, members, elites
+        starts = np.asarray(episode_start, dtype=bool).reshape(-1)
+        if starts.any():
+            fresh_mean = self.initial_state(int(starts.sum()))[0]
+            mean[starts] = fresh_mean
+            members[starts] = -1
+            elites[starts] = fresh_mean[:, None]  # a fresh episode carries no elites: repeat the initial plan
+        return mean, members, elites
+
+    def plan(
+        self,
+        obs: np.ndarray,
+        state: PlanState | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+        thompson: bool = False,
+    ) -> tuple[np.ndarray, PlanState]:
+        """First planned action for each env, and the state for the next call.
+
+        :param obs: ``(E, obs_dim)`` raw observations
+        :param thompson: plan each env with its own member, drawn uniformly when its episode starts (PSMPC);
+            otherwise plan with the whole ensemble under :attr:`propagation` (plain MPC, and evaluation)
+        """
+        n_envs = obs.shape[0]
+        if not np.isfinite(obs).all():
+            bad = np.argwhere(~np.isfinite(obs).all(axis=1)).flatten().tolist()
+            raise ValueError(f"Observation of env(s) {bad} holds NaN or inf: {obs[bad]}")
+        if state is None:
+            state = self.initial_state(n_envs)
+        mean, members, elites = self._reset_where(state, episode_start)
+        if mean.shape[0] != n_envs:
+            raise ValueError(f"The plan state is for {mean.shape[0]} envs but {n_envs} observations were given")
+        members_t = None
+        if thompson:
+            unset = members < 0
+            # Sec. IV-B: j ~ Unif(1..M) once per episode, kept for the whole episode.
+            members[unset] = np.random.randint(self.ensemble_size, size=int(unset.sum()))
+            members_t = th.as_tensor(members, device=self.device)
+        generator = None
+        if deterministic:
+            generator = th.Generator(device=self.device).manual_seed(DETERMINISTIC_SEED)
+        start = time.perf_counter()
+        result = self.planner.plan(
+            th.as_tensor(obs, dtype=th.float32, device=self.device),
+            th.as_tensor(mean, device=self.device),
+            th.as_tensor(elites, device=self.device),
+            members_t,
+            generator,
+        )
+        action = th.maximum(th.minimum(result.solution[:, 0], self.action_high), self.action_low).cpu().numpy()
+        next_state = (
+            self.planner.shift(result.next_mean).cpu().numpy(),
+            members,
+            result.kept_elites.cpu().numpy(),
+        )
+        self.plan_seconds += time.perf_counter() - start
+        self.plan_calls += n_envs
+        return action, next_state
+
+    def _predict(self, observation: th.Tensor, deterministic: bool = False) -> th.Tensor:
+        action, _ = self.plan(observation.cpu().numpy().reshape(-1, self.obs_dim), deterministic=deterministic)
+        return th.as_tensor(action)
+
+    def predict(
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        """Plan from raw observations; ``state`` carries the warm-start plan between calls (see module doc)."""
+        if isinstance(observation, dict):
+            raise ValueError("MPCPolicy takes flat Box observations; wrap Dict observation envs in FlattenObservation")
+        obs = np.asarray(observation, dtype=np.float32)
+        vectorized = obs.ndim == len(self.observation_space.shape) + 1
+        obs = obs.reshape(-1, self.obs_dim)
+        action, next_state = self.plan(obs, state, episode_start, deterministic)  # type: ignore[arg-type]
+        if not vectorized:
+            action = action[0]
+        return action, next_state

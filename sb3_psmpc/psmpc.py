@@ -1,0 +1,443 @@
+"""PSMPC: model predictive control with posterior (Thompson) sampling, as a Stable-Baselines3 algorithm.
+
+``PSMPC("MlpPolicy", env).learn(n)`` runs Algorithm 2 of the paper (see :meth:`PSMPC.learn`); ``MPC`` is the
+same algorithm without posterior sampling (the paper's baseline).
+"""
+
+from __future__ import annotations
+
+import io
+import pathlib
+import sys
+import time
+import warnings
+import zipfile
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.preprocessing import is_image_space
+from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
+from stable_baselines3.common.utils import safe_mean
+from stable_baselines3.common.vec_env import VecEnv
+
+from sb3_psmpc.buffers import TransitionBuffer
+from sb3_psmpc.policies import MPCPolicy, PlanState
+from sb3_psmpc.rewards import get_reward_spec
+
+__all__ = ["PSMPC", "MPC"]
+
+SelfPSMPC = TypeVar("SelfPSMPC", bound="PSMPC")
+EXPLORATIONS = ("thompson", "none")
+
+
+def _env_id(env: GymEnv | str | None) -> str | None:
+    if isinstance(env, str):
+        return env
+    if isinstance(env, VecEnv):
+        spec = env.get_attr("spec", indices=[0])[0]
+    else:
+        spec = getattr(getattr(env, "unwrapped", env), "spec", None) or getattr(env, "spec", None)
+    return getattr(spec, "id", None)
+
+
+def _check_observation_space(space: spaces.Space) -> None:
+    supported = "a flat (1-D) gymnasium.spaces.Box"
+    if isinstance(space, spaces.Dict):
+        raise ValueError(
+            f"Unsupported observation space {space}: PSMPC needs {supported}. Flatten Dict observations first, "
+            "e.g. with gymnasium.wrappers.FlattenObservation"
+        )
+    if not isinstance(space, spaces.Box):
+        raise ValueError(f"Unsupported observation space {type(space).__name__} ({space}): PSMPC needs {supported}")
+    if is_image_space(space, check_channels=False) or len(space.shape) != 1:
+        raise ValueError(f"Unsupported observation space {space} (image or multi-dimensional): PSMPC needs {supported}")
+
+
+class PSMPC(BaseAlgorithm):
+    """Model Predictive Control with Posterior Sampling (Cao et al.), PETS-style ensemble and CEM planner.
+
+    :param policy: ``"MlpPolicy"`` or an :class:`~sb3_psmpc.policies.MPCPolicy` subclass
+    :param env: the environment (a Box action space with finite bounds, a flat Box observation space)
+    :param ensemble_size: ensemble members ``M``
+    :param horizon: planning horizon ``h``
+    :param population_size: CEM candidates per iteration
+    :param num_elites: CEM elites
+    :param cem_iterations: CEM iterations per action
+    :param num_particles: particles per candidate (a multiple of ``ensemble_size`` for ``ts1``/``tsinf``)
+    :param propagation: how the whole ensemble is used when not Thompson sampling: ``"tsinf"``, ``"ts1"``, ``"expectation"``
+    :param optimizer: ``"cem"``, ``"icem"`` or ``"random"``
+    :param exploration: ``"thompson"`` (PSMPC: one member per episode, Sec. IV-B) or ``"none"`` (plain MPC)
+    :param learning_starts: random-action steps before the first model fit (Algorithm 2, line 1)
+    :param train_freq: refit the model after this many finished episodes (Algorithm 2, line 13)
+    :param model_epochs: maximum epochs of one refit (early stopping on the holdout set may stop sooner)
+    :param batch_size: minibatch size of model training
+    :param learning_rate: Adam learning rate of the model
+    :param weight_decay: L2 weight decay of the model
+    :param holdout_ratio: fraction of transitions held out for validation and early stopping
+    :param patience: epochs without holdout improvement before a refit stops
+    :param model_loss: ``"nll"`` (Eq. 5) or ``"mse"`` (Eq. 2)
+    :param bootstrap: train each member on its own bootstrap resample
+    :param buffer_size: transitions kept (per env)
+    :param reward_fn: batched torch ``(obs, action, next_obs) -> (N,)``; defaults to the known reward of the env id
+    :param termination_fn: batched torch ``(obs, action, next_obs) -> (N,) bool``; defaults to the env id's
+    :param learn_reward: make the ensemble predict the reward; ``None``: only when no reward function is known
+    :param planning_dtype: ``"float32"`` or ``"bfloat16"`` for the planner's matmuls
+    :param policy_kwargs: extra arguments of the policy (``net_arch``, ``activation``, ``optimizer_kwargs``, ...)
+    :param stats_window_size: episodes averaged for the rollout logs
+    :param tensorboard_log: TensorBoard log folder
+    :param verbose: 0 silent, 1 training logs, 2 debug
+    :param seed: seed of the RNGs (numpy, torch, env)
+    :param device: ``"cpu"``, ``"cuda"`` or ``"auto"``
+    :param _init_setup_model: build the networks now (SB3's ``load`` passes False)
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": MPCPolicy}
+    policy: MPCPolicy
+    replay_buffer: TransitionBuffer
+
+    def __init__(
+        self,
+        policy: str | type[MPCPolicy],
+        env: GymEnv | str | None,
+        ensemble_size: int = 5,
+        horizon: int = 30,
+        population_size: int = 500,
+        num_elites: int = 50,
+        cem_iterations: int = 5,
+        num_particles: int = 20,
+        propagation: str = "tsinf",
+        optimizer: str = "cem",
+        exploration: str = "thompson",
+        learning_starts: int = 1000,
+        train_freq: int = 1,
+        model_epochs: int = 50,
+        batch_size: int = 256,
+        learning_rate: float = 1e-3,
+        weight_decay: float = 5e-5,
+        holdout_ratio: float = 0.1,
+        patience: int = 5,
+        model_loss: str = "nll",
+        bootstrap: bool = True,
+        buffer_size: int = 1_000_000,
+        reward_fn: Any = None,
+        termination_fn: Any = None,
+        learn_reward: bool | None = None,
+        planning_dtype: str = "float32",
+        policy_kwargs: dict[str, Any] | None = None,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        _init_setup_model: bool = True,
+    ) -> None:
+        super().__init__(
+            policy,
+            env,
+            learning_rate=learning_rate,
+            policy_kwargs=policy_kwargs,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            verbose=verbose,
+            device=device,
+            support_multi_env=True,
+            seed=seed,
+        )
+        if exploration not in EXPLORATIONS:
+            raise ValueError(f"exploration must be one of {EXPLORATIONS}, got {exploration!r}")
+        if model_loss not in ("nll", "mse"):
+            raise ValueError(f"model_loss must be 'nll' or 'mse', got {model_loss!r}")
+        self.ensemble_size = ensemble_size
+        self.horizon = horizon
+        self.population_size = population_size
+        self.num_elites = num_elites
+        self.cem_iterations = cem_iterations
+        self.num_particles = num_particles
+        self.propagation = propagation
+        self.optimizer = optimizer
+        self.exploration = exploration
+        self.learning_starts = learning_starts
+        self.train_freq = train_freq
+        self.model_epochs = model_epochs
+        self.batch_size = batch_size
+        self.weight_decay = weight_decay
+        self.holdout_ratio = holdout_ratio
+        self.patience = patience
+        self.model_loss = model_loss
+        self.bootstrap = bootstrap
+        self.buffer_size = buffer_size
+        self.reward_fn = reward_fn
+        self.termination_fn = termination_fn
+        self.learn_reward = learn_reward
+        self.planning_dtype = planning_dtype
+        self.env_id = _env_id(env)
+        self._n_updates = 0
+        self._episodes_since_fit = 0
+        self._plan_state: PlanState | None = None
+        if self.observation_space is not None:
+            _check_observation_space(self.observation_space)
+        if self.action_space is not None:
+            if not isinstance(self.action_space, spaces.Box):
+                raise ValueError(
+                    f"Unsupported action space {type(self.action_space).__name__} ({self.action_space}): "
+                    "PSMPC plans continuous actions and needs a gymnasium.spaces.Box"
+                )
+            if not (np.isfinite(self.action_space.low).all() and np.isfinite(self.action_space.high).all()):
+                raise ValueError(f"The action space {self.action_space} must have finite bounds for the planner to sample")
+        if _init_setup_model:
+            self._setup_model()
+
+    # ------------------------------------------------------------------ set-up
+    def _resolve_rewards(self) -> tuple[Any, Any, bool]:
+        spec = get_reward_spec(self.env_id)
+        reward_fn = self.reward_fn if self.reward_fn is not None else (spec.reward_fn if spec else None)
+        termination_fn = self.termination_fn if self.termination_fn is not None else (spec.termination_fn if spec else None)
+        learn_reward = self.learn_reward if self.learn_reward is not None else reward_fn is None
+        if learn_reward and self.learn_reward is None:
+            warnings.warn(
+                f"No reward function is known for env {self.env_id!r} and none was given (reward_fn=...): the ensemble "
+                "will LEARN the reward, which plans worse than an exact one. Pass reward_fn, or register one with "
+                "sb3_psmpc.register_reward.",
+                stacklevel=3,
+            )
+        if learn_reward and termination_fn is None and self.verbose >= 1:
+            print("PSMPC: no termination function known; the planner assumes no predicted state is terminal")
+        return reward_fn, termination_fn, bool(learn_reward)
+
+    def _check_reward_fn(self, reward_fn: Any, what: str) -> None:
+        """Call a user function on a small batch so that a wrong shape fails now, not mid-training."""
+        assert isinstance(self.observation_space, spaces.Box) and isinstance(self.action_space, spaces.Box)
+        n = 4
+        obs = th.as_tensor(np.stack([self.observation_space.sample() for _ in range(n)]), dtype=th.float32, device=self.device)
+        act = th.as_tensor(np.stack([self.action_space.sample() for _ in range(n)]), dtype=th.float32, device=self.device)
+        out = reward_fn(obs, act, obs.clone())
+        if not isinstance(out, th.Tensor) or tuple(out.shape) != (n,):
+            shape = tuple(out.shape) if isinstance(out, th.Tensor) else type(out).__name__
+            raise ValueError(
+                f"{what} must return a torch tensor of shape (batch,), one value per transition: for obs of shape "
+                f"({n}, {obs.shape[1]}) and actions ({n}, {act.shape[1]}) it returned {shape}, expected ({n},)"
+            )
+
+    def _setup_model(self) -> None:
+        self._setup_lr_schedule()
+        self.set_random_seed(self.seed)
+        reward_fn, termination_fn, learn_reward = self._resolve_rewards()
+        if self.reward_fn is not None:
+            self._check_reward_fn(self.reward_fn, "reward_fn")
+        if self.termination_fn is not None:
+            self._check_reward_fn(self.termination_fn, "termination_fn")
+        self.replay_buffer = TransitionBuffer(
+            self.buffer_size, self.observation_space, self.action_space, device="cpu", n_envs=self.n_envs
+        )
+        policy_kwargs = dict(
+            ensemble_size=self.ensemble_size,
+            learn_reward=learn_reward,
+            reward_fn=None if learn_reward else reward_fn,
+            termination_fn=termination_fn,
+            horizon=self.horizon,
+            population_size=self.population_size,
+            num_elites=self.num_elites,
+            cem_iterations=self.cem_iterations,
+            num_particles=self.num_particles,
+            propagation=self.propagation,
+            optimizer=self.optimizer,
+            planning_dtype=self.planning_dtype,
+            model_learning_rate=self.lr_schedule(1.0),
+            weight_decay=self.weight_decay,
+        )
+        policy_kwargs.update(self.policy_kwargs)
+        self.policy = self.policy_class(self.observation_space, self.action_space, self.lr_schedule, **policy_kwargs)
+        self.policy = self.policy.to(self.device)
+
+    # ------------------------------------------------------------------ Algorithm 2
+    def learn(
+        self: SelfPSMPC,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 1,
+        tb_log_name: str = "PSMPC",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfPSMPC:
+        """Algorithm 2: random exploration, fit the ensemble, then episodes of MPC with a sampled member.
+
+        ``log_interval`` counts episodes; a callback whose ``on_step`` returns False stops training.
+        """
+        total_timesteps, callback = self._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+        callback.on_training_start(locals(), globals())
+        assert self.env is not None
+        self._check_finite(self._current_obs(), "the env reset")
+        callback.on_rollout_start()
+        while self.num_timesteps < total_timesteps:
+            if self.num_timesteps < self.learning_starts:
+                actions = np.stack([self.action_space.sample() for _ in range(self.env.num_envs)])  # line 1: random
+            else:
+                if not bool(self.policy.ensemble.fitted) or self._episodes_since_fit >= self.train_freq:
+                    callback.on_rollout_end()
+                    self.train()  # lines 2 and 13: fit the M networks on D' (Eq. 5)
+                    callback.on_rollout_start()
+                # lines 4-6: each env plans with its member j, drawn when its episode starts (PSMPC), or with
+                # the whole ensemble (plain MPC).
+                actions, self._plan_state = self.policy.plan(
+                    self._current_obs(), self._plan_state, self._last_episode_starts, thompson=self.exploration == "thompson"
+                )
+            if not self._step_env(actions, callback, log_interval):  # line 7: act, augment D'
+                break
+        callback.on_rollout_end()
+        callback.on_training_end()
+        return self
+
+    def _current_obs(self) -> np.ndarray:
+        """The raw (not VecNormalize-d) last observation, as the model and planner see states."""
+        obs = self._last_original_obs if self._vec_normalize_env is not None else self._last_obs
+        return np.asarray(obs, dtype=np.float32).reshape(self.n_envs, -1)
+
+    def _check_finite(self, obs: np.ndarray, where: str) -> None:
+        if not np.isfinite(obs).all():
+            bad = np.argwhere(~np.isfinite(np.asarray(obs).reshape(obs.shape[0], -1)).all(axis=1)).flatten().tolist()
+            raise ValueError(
+                f"NaN or inf in the observation of env(s) {bad} after {where} (step {self.num_timesteps}); "
+                "refusing to store it, it would corrupt the model"
+            )
+
+    def _step_env(self, actions: np.ndarray, callback: BaseCallback, log_interval: int | None) -> bool:
+        assert self.env is not None
+        new_obs, rewards, dones, infos = self.env.step(actions)
+        self.num_timesteps += self.env.num_envs
+        callback.update_locals(locals())
+        if not callback.on_step():
+            return False
+        self._update_info_buffer(infos, dones)
+
+        if self._vec_normalize_env is not None:
+            new_obs_raw = self._vec_normalize_env.get_original_obs()
+            rewards_raw = self._vec_normalize_env.get_original_reward()
+        else:
+            new_obs_raw, rewards_raw = new_obs, rewards
+        next_obs = np.array(new_obs_raw, dtype=np.float32, copy=True)
+        for i, done in enumerate(dones):
+            if done and infos[i].get("terminal_observation") is not None:
+                terminal = infos[i]["terminal_observation"]
+                if self._vec_normalize_env is not None:
+                    terminal = self._vec_normalize_env.unnormalize_obs(terminal)
+                next_obs[i] = terminal
+        self._check_finite(next_obs, f"env.step (timestep {self.num_timesteps})")
+        if not np.isfinite(rewards_raw).all():
+            raise ValueError(f"NaN or inf reward {rewards_raw} at step {self.num_timesteps}")
+        self.replay_buffer.add(self._current_obs(), next_obs, actions, rewards_raw, dones, infos)  # type: ignore[arg-type]
+
+        self._last_obs = new_obs  # type: ignore[assignment]
+        if self._vec_normalize_env is not None:
+            self._last_original_obs = new_obs_raw
+        self._last_episode_starts = dones
+        n_done = int(np.sum(dones))
+        if n_done:
+            self._episode_num += n_done
+            self._episodes_since_fit += n_done
+            if log_interval is not None and self._episode_num % log_interval < n_done:
+                self._dump_logs()
+        return True
+
+    def train(self) -> None:
+        """Refit the ensemble on every stored transition and log the fit."""
+        data = self.replay_buffer.all_transitions()
+        self.policy.set_training_mode(True)
+        report = self.policy.ensemble.fit(
+            data.obs,
+            data.actions,
+            data.next_obs,
+            data.rewards,
+            optimizer=self.policy.model_optimizer,
+            epochs=self.model_epochs,
+            batch_size=self.batch_size,
+            learning_rate=self.lr_schedule(self._current_progress_remaining),
+            holdout_ratio=self.holdout_ratio,
+            patience=self.patience,
+            loss_type=self.model_loss,
+            bootstrap=self.bootstrap,
+            rng=np.random.default_rng(np.random.randint(2**31 - 1)),
+        )
+        self.policy.set_training_mode(False)
+        self._n_updates += 1
+        self._episodes_since_fit = 0
+        self.logger.record("train/model_loss", report.train_loss)
+        self.logger.record("train/holdout_mse", report.holdout_mse)
+        self.logger.record("train/holdout_nll", report.holdout_nll)
+        self.logger.record("train/epistemic_std", report.epistemic_std)
+        self.logger.record("train/aleatoric_std", report.aleatoric_std)
+        self.logger.record("train/model_epochs", report.epochs)
+        self.logger.record("train/fit_time", report.seconds)
+        self.logger.record("train/n_transitions", report.n_train + report.n_holdout)
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+
+    def _dump_logs(self) -> None:
+        time_elapsed = max((time.time_ns() - self.start_time) / 1e9, sys.float_info.epsilon)
+        fps = int((self.num_timesteps - self._num_timesteps_at_start) / time_elapsed)
+        self.logger.record("time/episodes", self._episode_num, exclude="tensorboard")
+        if self.ep_info_buffer:
+            self.logger.record("rollout/ep_rew_mean", safe_mean([info["r"] for info in self.ep_info_buffer]))
+            self.logger.record("rollout/ep_len_mean", safe_mean([info["l"] for info in self.ep_info_buffer]))
+        if self.ep_success_buffer:
+            self.logger.record("rollout/success_rate", safe_mean(self.ep_success_buffer))
+        if self.policy.plan_calls:
+            self.logger.record("time/plan_time_per_action", self.policy.plan_seconds / self.policy.plan_calls)
+        self.logger.record("time/fps", fps)
+        self.logger.record("time/time_elapsed", int(time_elapsed), exclude="tensorboard")
+        self.logger.record("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
+        self.logger.dump(step=self.num_timesteps)
+
+    # ------------------------------------------------------------------ save / load
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "replay_buffer", "_plan_state"]
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        # The policy's state dict holds every weight: ensemble members, logvar bounds, input normaliser.
+        return ["policy", "policy.model_optimizer"], []
+
+    def save_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
+        """Pickle the transition buffer (used by ``CheckpointCallback(save_replay_buffer=True)``)."""
+        save_to_pkl(path, self.replay_buffer, self.verbose)
+
+    def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
+        buffer = load_from_pkl(path, self.verbose)
+        if not isinstance(buffer, TransitionBuffer):
+            raise ValueError(f"{path} does not hold a TransitionBuffer (got {type(buffer).__name__})")
+        self.replay_buffer = buffer
+
+    @classmethod
+    def load(  # type: ignore[override]
+        cls: type[SelfPSMPC],
+        path: str | pathlib.Path | io.BufferedIOBase,
+        env: GymEnv | None = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        **kwargs: Any,
+    ) -> SelfPSMPC:
+        """SB3's ``load``, turning a truncated or corrupt file into one clear error instead of a half-loaded model."""
+        with warnings.catch_warnings():
+            # SB3 only warns when a pickled attribute cannot be restored; for us that is a broken file.
+            warnings.filterwarnings("error", message="Could not deserialize object")
+            try:
+                return super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
+            except (zipfile.BadZipFile, EOFError, RuntimeError, KeyError, UserWarning, ValueError) as error:
+                if isinstance(error, ValueError) and "space" in str(error).lower():
+                    raise  # a mismatched env is the user's error, not a corrupt file
+                raise ValueError(f"Could not load a {cls.__name__} model from {path!r}: the file is truncated or corrupt ({error})") from error
+
+
+class MPC(PSMPC):
+    """The paper's baseline: the same learned ensemble and planner, no posterior sampling (``exploration="none"``)."""
+
+    def __init__(self, policy: str | type[MPCPolicy], env: GymEnv | str | None, **kwargs: Any) -> None:
+        if kwargs.get("exploration", "none") != "none":
+            raise ValueError("MPC plans without posterior sampling; use PSMPC for exploration='thompson'")
+        kwargs["exploration"] = "none"
+        super().__init__(policy, env, **kwargs)

@@ -1,0 +1,133 @@
+"""Reward and termination functions the planner evaluates on predicted transitions.
+
+Each function is a batched torch function of ``(obs, action, next_obs)`` (shapes ``(N, obs_dim)``,
+``(N, act_dim)``, ``(N, obs_dim)``) returning shape ``(N,)``: float rewards, or bools for terminations. They are
+exact re-statements of the gymnasium envs' own rewards in terms of what the observation holds; where the
+observation lacks a quantity (the x position of the locomotion envs), the nearest observed one is used and
+``tests/test_rewards.py`` measures the difference.
+
+Look-up is by env id (:func:`get_reward_spec`); a user ``reward_fn``/``termination_fn`` overrides; an env with
+neither makes the ensemble learn the reward (see ``PSMPC``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch as th
+
+__all__ = ["RewardSpec", "REWARD_SPECS", "get_reward_spec", "register_reward"]
+
+TransitionFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
+
+
+@dataclass(frozen=True)
+class RewardSpec:
+    """The reward and (optional) termination function of one env, and a note on how exact they are."""
+
+    reward_fn: TransitionFn
+    termination_fn: TransitionFn | None = None
+    note: str = "exact"
+
+
+def _never(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+    return th.zeros(obs.shape[0], dtype=th.bool, device=obs.device)
+
+
+# ---------------------------------------------------------------- classic control
+def pendulum_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+    # The env charges the state *before* the step: cost = theta^2 + 0.1 thdot^2 + 0.001 u^2, u clipped to +-2.
+    theta = th.atan2(obs[:, 1], obs[:, 0])
+    torque = action[:, 0].clamp(-2.0, 2.0)
+    return -(theta**2 + 0.1 * obs[:, 2] ** 2 + 0.001 * torque**2)
+
+
+def mountain_car_termination(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+    return (next_obs[:, 0] >= 0.45) & (next_obs[:, 1] >= 0.0)
+
+
+def mountain_car_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+    # +100 on reaching the flag, minus 0.1 a^2 on the (unclipped) action, as MountainCarContinuous-v0.
+    return 100.0 * mountain_car_termination(obs, action, next_obs).float() - 0.1 * action[:, 0] ** 2
+
+
+# ---------------------------------------------------------------- MuJoCo v5
+def inverted_pendulum_termination(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+    return (next_obs[:, 1].abs() > 0.2) | ~th.isfinite(next_obs).all(dim=-1)
+
+
+def inverted_pendulum_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+    return (~inverted_pendulum_termination(obs, action, next_obs)).float()
+
+
+def reacher_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+    # v5 charges the state after the step; next_obs[8:10] is fingertip - target in the plane.
+    return -next_obs[:, 8:10].norm(dim=-1) - 0.1 * (action**2).sum(dim=-1)
+
+
+def pusher_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+    tips, obj, goal = next_obs[:, 14:17], next_obs[:, 17:20], next_obs[:, 20:23]
+    return -(obj - goal).norm(dim=-1) - 0.5 * (obj - tips).norm(dim=-1) - 0.1 * (action**2).sum(dim=-1)
+
+
+def half_cheetah_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+    # The env uses the finite-difference x velocity over the frame; the observation holds the root's x
+    # velocity at the end of the step (next_obs[8]), which is what the model can predict.
+    return next_obs[:, 8] - 0.1 * (action**2).sum(dim=-1)
+
+
+def hopper_termination(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+    z, angle = next_obs[:, 0], next_obs[:, 1]
+    state_ok = ((next_obs[:, 1:] > -100.0) & (next_obs[:, 1:] < 100.0)).all(dim=-1)
+    healthy = state_ok & (z > 0.7) & (angle > -0.2) & (angle < 0.2)
+    return ~healthy
+
+
+def hopper_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+    healthy = (~hopper_termination(obs, action, next_obs)).float()
+    return next_obs[:, 5] + healthy - 1e-3 * (action**2).sum(dim=-1)
+
+
+def walker_termination(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+    z, angle = next_obs[:, 0], next_obs[:, 1]
+    return ~((z > 0.8) & (z < 2.0) & (angle > -1.0) & (angle < 1.0))
+
+
+def walker_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+    healthy = (~walker_termination(obs, action, next_obs)).float()
+    return next_obs[:, 8] + healthy - 1e-3 * (action**2).sum(dim=-1)
+
+
+def swimmer_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+    return next_obs[:, 3] - 1e-4 * (action**2).sum(dim=-1)
+
+
+_LOCOMOTION_NOTE = "approximate: observed end-of-step x velocity instead of the env's finite difference over the frame"
+
+REWARD_SPECS: dict[str, RewardSpec] = {
+    "Pendulum-v1": RewardSpec(pendulum_reward, None),
+    "MountainCarContinuous-v0": RewardSpec(mountain_car_reward, mountain_car_termination),
+    "InvertedPendulum-v5": RewardSpec(inverted_pendulum_reward, inverted_pendulum_termination),
+    "Reacher-v5": RewardSpec(reacher_reward, None),
+    "Pusher-v5": RewardSpec(pusher_reward, None),
+    "HalfCheetah-v5": RewardSpec(half_cheetah_reward, None, _LOCOMOTION_NOTE),
+    "Hopper-v5": RewardSpec(hopper_reward, hopper_termination, _LOCOMOTION_NOTE),
+    "Walker2d-v5": RewardSpec(walker_reward, walker_termination, _LOCOMOTION_NOTE),
+    "Swimmer-v5": RewardSpec(swimmer_reward, None, _LOCOMOTION_NOTE),
+}
+
+
+def register_reward(env_id: str, reward_fn: TransitionFn, termination_fn: TransitionFn | None = None, note: str = "") -> None:
+    """Make ``PSMPC`` plan with ``reward_fn`` (and ``termination_fn``) whenever it meets ``env_id``."""
+    REWARD_SPECS[env_id] = RewardSpec(reward_fn, termination_fn, note or "registered by user")
+
+
+def get_reward_spec(env_id: str | None) -> RewardSpec | None:
+    """The known reward of ``env_id`` (our own ``sb3_psmpc/`` envs included), or ``None``."""
+    if env_id is None:
+        return None
+    if env_id.startswith("sb3_psmpc/") and env_id not in REWARD_SPECS:
+        # Our own envs register their rewards when their module is imported.
+        import sb3_psmpc.envs  # noqa: F401
+    return REWARD_SPECS.get(env_id)

@@ -1,0 +1,77 @@
+"""Each known reward/termination function against the env's own reward on real transitions."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+
+from sb3_psmpc.rewards import REWARD_SPECS, get_reward_spec
+
+# Max |ours - env| per step allowed. Exact ones differ only by float32 rounding of the observation; the
+# locomotion ones use the observed end-of-step x velocity where the env differentiates x over the 5-substep
+# frame (the velocity changes within the frame), measured below and printed.
+TOLERANCE = {
+    "Pendulum-v1": 1e-4,
+    "MountainCarContinuous-v0": 1e-5,
+    "InvertedPendulum-v5": 0.0,
+    "Reacher-v5": 1e-5,
+    "Pusher-v5": 1e-5,
+    "HalfCheetah-v5": 1.5,
+    "Hopper-v5": 1.0,
+    "Walker2d-v5": 1.0,
+    "Swimmer-v5": 0.05,
+}
+CORRELATION_MIN = {"HalfCheetah-v5": 0.9, "Hopper-v5": 0.9, "Walker2d-v5": 0.9, "Swimmer-v5": 0.9}
+
+
+def collect(env_id: str, n_steps: int, seed: int = 0) -> tuple[np.ndarray, ...]:
+    env = gym.make(env_id)
+    obs, _ = env.reset(seed=seed)
+    env.action_space.seed(seed)
+    rows: list[tuple] = []
+    for _ in range(n_steps):
+        action = env.action_space.sample()
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        rows.append((obs, action, next_obs, reward, terminated))
+        obs = next_obs
+        if terminated or truncated:
+            obs, _ = env.reset()
+    env.close()
+    obs_a, act_a, next_a, rew_a, term_a = (np.array(x) for x in zip(*rows))
+    return obs_a, act_a, next_a, rew_a, term_a
+
+
+@pytest.mark.parametrize("env_id", sorted(TOLERANCE))
+def test_known_reward_matches_env(env_id: str) -> None:
+    spec = get_reward_spec(env_id)
+    assert spec is not None
+    obs, act, next_obs, reward, terminated = collect(env_id, 300)
+    t = lambda x: th.as_tensor(x, dtype=th.float32)  # noqa: E731
+    ours = spec.reward_fn(t(obs), t(act), t(next_obs)).numpy()
+    assert ours.shape == reward.shape
+    err = np.abs(ours - reward)
+    print(f"{env_id}: max |reward error| {err.max():.3g}, mean {err.mean():.3g} ({spec.note})")
+    assert err.max() <= TOLERANCE[env_id] + 1e-6
+    if env_id in CORRELATION_MIN:
+        assert np.corrcoef(ours, reward)[0, 1] >= CORRELATION_MIN[env_id]
+    if spec.termination_fn is not None:
+        done = spec.termination_fn(t(obs), t(act), t(next_obs)).numpy()
+        assert done.dtype == bool
+        np.testing.assert_array_equal(done, terminated)
+
+
+def test_mountain_car_goal_bonus() -> None:
+    spec = REWARD_SPECS["MountainCarContinuous-v0"]
+    obs = th.tensor([[0.44, 0.01], [0.44, 0.01]])
+    nxt = th.tensor([[0.46, 0.02], [0.40, 0.02]])
+    act = th.tensor([[1.0], [1.0]])
+    np.testing.assert_allclose(spec.reward_fn(obs, act, nxt).numpy(), [100.0 - 0.1, -0.1], rtol=1e-6)
+    assert spec.termination_fn is not None
+    assert spec.termination_fn(obs, act, nxt).tolist() == [True, False]
+
+
+def test_unknown_env_has_no_spec() -> None:
+    assert get_reward_spec("NoSuchEnv-v0") is None
+    assert get_reward_spec(None) is None
