@@ -117,7 +117,9 @@ class ProbabilisticEnsemble(nn.Module):
     def _init_weight(self, fan_in: int, fan_out: int) -> th.Tensor:
         # Truncated normal with std 1/(2 sqrt(fan_in)), as PETS initialises its ensemble layers.
         weight = th.empty(self.ensemble_size, fan_in, fan_out)
-        nn.init.trunc_normal_(weight, std=1.0 / (2.0 * math.sqrt(fan_in)), a=-2.0 / math.sqrt(fan_in), b=2.0 / math.sqrt(fan_in))
+        nn.init.trunc_normal_(
+            weight, std=1.0 / (2.0 * math.sqrt(fan_in)), a=-2.0 / math.sqrt(fan_in), b=2.0 / math.sqrt(fan_in)
+        )
         return weight
 
     # ------------------------------------------------------------------ forward passes
@@ -207,9 +209,7 @@ class ProbabilisticEnsemble(nn.Module):
         self.input_mean.copy_(th.as_tensor(mean, dtype=th.float32))
         self.input_std.copy_(th.as_tensor(std, dtype=th.float32))
 
-    def loss(
-        self, normalized_inputs: th.Tensor, targets: th.Tensor, loss_type: str = "nll"
-    ) -> tuple[th.Tensor, th.Tensor]:
+    def loss(self, normalized_inputs: th.Tensor, targets: th.Tensor, loss_type: str = "nll") -> tuple[th.Tensor, th.Tensor]:
         """Training loss summed over members, and the per-member MSE. Shapes ``(M, B, in)``, ``(M, B, out)``."""
         mean, logvar = self(normalized_inputs)
         sq_err = (mean - targets) ** 2
@@ -276,7 +276,9 @@ class ProbabilisticEnsemble(nn.Module):
         permutation = rng.permutation(n)
         n_holdout = min(int(n * holdout_ratio), max_holdout) if n >= 10 else 0
         holdout_idx, train_idx = permutation[:n_holdout], permutation[n_holdout:]
-        inputs = self.normalize(th.as_tensor(obs, dtype=th.float32, device=device), th.as_tensor(actions, dtype=th.float32, device=device))
+        inputs = self.normalize(
+            th.as_tensor(obs, dtype=th.float32, device=device), th.as_tensor(actions, dtype=th.float32, device=device)
+        )
         targets = th.as_tensor(targets_np, dtype=th.float32, device=device)
         train_idx_t = th.as_tensor(train_idx, device=device)
         holdout_in = inputs[holdout_idx].unsqueeze(0).expand(self.ensemble_size, -1, -1)
@@ -296,8 +298,11 @@ class ProbabilisticEnsemble(nn.Module):
         def holdout_scores() -> th.Tensor:
             with th.no_grad():
                 if n_holdout == 0:
-                    return self.loss(inputs[train_idx_t].unsqueeze(0).expand(self.ensemble_size, -1, -1),
-                                     targets[train_idx_t].unsqueeze(0).expand(self.ensemble_size, -1, -1), loss_type)[1]
+                    return self.loss(
+                        inputs[train_idx_t].unsqueeze(0).expand(self.ensemble_size, -1, -1),
+                        targets[train_idx_t].unsqueeze(0).expand(self.ensemble_size, -1, -1),
+                        loss_type,
+                    )[1]
                 return self.loss(holdout_in, holdout_out, loss_type)[1]
 
         best_scores = holdout_scores()
@@ -310,7 +315,7 @@ class ProbabilisticEnsemble(nn.Module):
             shuffled = member_rows[:, th.randperm(n_train, device=device)]
             batch_losses = []
             for start_col in range(0, n_train, batch_size):
-                rows = train_idx_t[shuffled[:, start_col:start_col + batch_size]]
+                rows = train_idx_t[shuffled[:, start_col : start_col + batch_size]]
                 loss, _ = self.loss(inputs[rows], targets[rows], loss_type)
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()

@@ -124,8 +124,9 @@ class TrajectoryEvaluator:
             per_member = n_particles // n_groups if mode != "expectation" else n_particles
             per_group = n_envs * n_cand * per_member
             pw = ens.planning_weights(th.arange(n_groups, device=device), self.dtype)
-            state = obs[None, :, None, None, :].expand(n_groups if mode != "expectation" else 1, n_envs, n_cand, per_member,
-                                                       obs_dim)
+            state = obs[None, :, None, None, :].expand(
+                n_groups if mode != "expectation" else 1, n_envs, n_cand, per_member, obs_dim
+            )
             state = state.reshape(state.shape[0], -1, obs_dim)
         state = state.contiguous()
         rows = state.shape[0] * state.shape[1]
@@ -154,8 +155,11 @@ class TrajectoryEvaluator:
                 noise = th.randn(mean.shape, generator=generator, device=device)
                 sample = mean + th.exp(0.5 * logvar) * noise
             next_state = state + sample[..., :obs_dim]
-            flat_obs, flat_act, flat_next = state.reshape(rows, obs_dim), actions_rows.reshape(rows, act_dim), next_state.reshape(
-                rows, obs_dim)
+            flat_obs, flat_act, flat_next = (
+                state.reshape(rows, obs_dim),
+                actions_rows.reshape(rows, act_dim),
+                next_state.reshape(rows, obs_dim),
+            )
             if ens.learn_reward:
                 reward = mean[..., obs_dim].reshape(rows)
             else:
@@ -212,23 +216,35 @@ def _clip(x: th.Tensor, low: th.Tensor, high: th.Tensor) -> th.Tensor:
 class CEMOptimizer:
     """Cross-entropy method over action sequences (Algorithm 1), PETS-style.
 
-    Samples from a Gaussian truncated at two standard deviations whose variance is shrunk near the bounds, so
-    every sample is feasible; refits the Gaussian to the elites with smoothing ``alpha``; returns the mean of
-    the last iteration's elites.
+    Samples from a Gaussian truncated at two standard deviations, made feasible by the bounds; refits the
+    Gaussian to the elites with smoothing ``alpha``; returns the mean of the last iteration's elites.
 
     :param population_size: candidates per iteration ``n``
     :param num_elites: elites refitted each iteration
     :param iterations: CEM iterations ``l``
     :param alpha: weight of the old mean/variance in the refit (PETS: 0.1)
+    :param bound_handling: ``"clip"`` clips samples to the bounds, so a bang-bang optimum on a bound is reached;
+        ``"shrink"`` is PETS' rule, shrinking the variance near a bound so that no sample leaves it (which makes
+        the mean creep towards an optimum on the bound only slowly: ``tests/test_planning.py`` shows both)
     """
 
-    def __init__(self, population_size: int = 500, num_elites: int = 50, iterations: int = 5, alpha: float = 0.1) -> None:
+    def __init__(
+        self,
+        population_size: int = 500,
+        num_elites: int = 50,
+        iterations: int = 5,
+        alpha: float = 0.1,
+        bound_handling: str = "clip",
+    ) -> None:
         if not 0 < num_elites <= population_size:
             raise ValueError(f"num_elites must be in (0, population_size={population_size}], got {num_elites}")
+        if bound_handling not in ("clip", "shrink"):
+            raise ValueError(f"bound_handling must be 'clip' or 'shrink', got {bound_handling!r}")
         self.population_size = population_size
         self.num_elites = num_elites
         self.iterations = iterations
         self.alpha = alpha
+        self.bound_handling = bound_handling
 
     def optimize(
         self,
@@ -244,9 +260,12 @@ class CEMOptimizer:
         n_envs, horizon, act_dim = mean.shape
         elite_mean = mean
         for _ in range(self.iterations):
-            # Shrink the variance where the mean is near a bound so that mean +- 2 std stays feasible.
-            bound_var = th.minimum(((mean - low) / 2.0) ** 2, ((high - mean) / 2.0) ** 2)
-            std = th.sqrt(th.minimum(bound_var, var))
+            if self.bound_handling == "shrink":
+                # PETS: shrink the variance near a bound so that mean +- 2 std stays feasible.
+                bound_var = th.minimum(((mean - low) / 2.0) ** 2, ((high - mean) / 2.0) ** 2)
+                std = th.sqrt(th.minimum(bound_var, var))
+            else:
+                std = th.sqrt(var)
             noise = th.randn(n_envs, self.population_size, horizon, act_dim, generator=generator, device=mean.device)
             samples = _clip(mean[:, None] + std[:, None] * noise.clamp_(-2.0, 2.0), low, high)
             values = objective(samples)
@@ -397,7 +416,7 @@ def make_optimizer(
 ) -> Optimizer:
     """Build an optimizer by name: ``"cem"``, ``"icem"`` or ``"random"``."""
     if name == "cem":
-        return CEMOptimizer(population_size, num_elites, iterations, alpha)
+        return CEMOptimizer(population_size, num_elites, iterations, alpha, **kwargs)  # type: ignore[arg-type]
     if name == "icem":
         return ICEMOptimizer(population_size, num_elites, iterations, alpha=alpha, **kwargs)  # type: ignore[arg-type]
     if name == "random":

@@ -137,6 +137,8 @@ class PSMPC(BaseAlgorithm):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ) -> None:
+        if env is not None and not isinstance(env, str) and hasattr(env, "observation_space"):
+            _check_observation_space(env.observation_space)  # before SB3's own, less specific, checks
         super().__init__(
             policy,
             env,
@@ -180,9 +182,9 @@ class PSMPC(BaseAlgorithm):
         self._n_updates = 0
         self._episodes_since_fit = 0
         self._plan_state: PlanState | None = None
-        if self.observation_space is not None:
+        if getattr(self, "observation_space", None) is not None:
             _check_observation_space(self.observation_space)
-        if self.action_space is not None:
+        if getattr(self, "action_space", None) is not None:
             if not isinstance(self.action_space, spaces.Box):
                 raise ValueError(
                     f"Unsupported action space {type(self.action_space).__name__} ({self.action_space}): "
@@ -269,7 +271,9 @@ class PSMPC(BaseAlgorithm):
 
         ``log_interval`` counts episodes; a callback whose ``on_step`` returns False stops training.
         """
-        total_timesteps, callback = self._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+        total_timesteps, callback = self._setup_learn(
+            total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
+        )
         callback.on_training_start(locals(), globals())
         assert self.env is not None
         self._check_finite(self._current_obs(), "the env reset")
@@ -427,10 +431,12 @@ class PSMPC(BaseAlgorithm):
             warnings.filterwarnings("error", message="Could not deserialize object")
             try:
                 return super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
-            except (zipfile.BadZipFile, EOFError, RuntimeError, KeyError, UserWarning, ValueError) as error:
+            except (zipfile.BadZipFile, EOFError, RuntimeError, KeyError, UserWarning, ValueError, AssertionError) as error:
                 if isinstance(error, ValueError) and "space" in str(error).lower():
                     raise  # a mismatched env is the user's error, not a corrupt file
-                raise ValueError(f"Could not load a {cls.__name__} model from {path!r}: the file is truncated or corrupt ({error})") from error
+                raise ValueError(
+                    f"Could not load a {cls.__name__} model from {path!r}: the file is truncated or corrupt ({error})"
+                ) from error
 
 
 class MPC(PSMPC):

@@ -31,10 +31,6 @@ class RewardSpec:
     note: str = "exact"
 
 
-def _never(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
-    return th.zeros(obs.shape[0], dtype=th.bool, device=obs.device)
-
-
 # ---------------------------------------------------------------- classic control
 def pendulum_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
     # The env charges the state *before* the step: cost = theta^2 + 0.1 thdot^2 + 0.001 u^2, u clipped to +-2.
@@ -62,8 +58,9 @@ def inverted_pendulum_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Ten
 
 
 def reacher_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
-    # v5 charges the state after the step; next_obs[8:10] is fingertip - target in the plane.
-    return -next_obs[:, 8:10].norm(dim=-1) - 0.1 * (action**2).sum(dim=-1)
+    # v5 charges the state after the step; next_obs[8:10] is fingertip - target in the plane. The control
+    # weight is 1, the default of gymnasium's reacher_v5.py (its docstring says 0.1; the code, and so the env, 1).
+    return -next_obs[:, 8:10].norm(dim=-1) - 1.0 * (action**2).sum(dim=-1)
 
 
 def pusher_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
@@ -71,10 +68,15 @@ def pusher_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.
     return -(obj - goal).norm(dim=-1) - 0.5 * (obj - tips).norm(dim=-1) - 0.1 * (action**2).sum(dim=-1)
 
 
+def _frame_velocity(obs: th.Tensor, next_obs: th.Tensor, index: int) -> th.Tensor:
+    # The locomotion envs reward (x_after - x_before) / dt over a frame of several substeps, but the x position
+    # is not observed. The trapezoid rule on the observed start and end velocities estimates the mean velocity
+    # over the frame better than the end velocity alone (tests/test_rewards.py measures both errors).
+    return 0.5 * (obs[:, index] + next_obs[:, index])
+
+
 def half_cheetah_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
-    # The env uses the finite-difference x velocity over the frame; the observation holds the root's x
-    # velocity at the end of the step (next_obs[8]), which is what the model can predict.
-    return next_obs[:, 8] - 0.1 * (action**2).sum(dim=-1)
+    return _frame_velocity(obs, next_obs, 8) - 0.1 * (action**2).sum(dim=-1)
 
 
 def hopper_termination(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
@@ -86,7 +88,7 @@ def hopper_termination(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -
 
 def hopper_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
     healthy = (~hopper_termination(obs, action, next_obs)).float()
-    return next_obs[:, 5] + healthy - 1e-3 * (action**2).sum(dim=-1)
+    return _frame_velocity(obs, next_obs, 5) + healthy - 1e-3 * (action**2).sum(dim=-1)
 
 
 def walker_termination(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
@@ -96,14 +98,14 @@ def walker_termination(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -
 
 def walker_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
     healthy = (~walker_termination(obs, action, next_obs)).float()
-    return next_obs[:, 8] + healthy - 1e-3 * (action**2).sum(dim=-1)
+    return _frame_velocity(obs, next_obs, 8) + healthy - 1e-3 * (action**2).sum(dim=-1)
 
 
 def swimmer_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
-    return next_obs[:, 3] - 1e-4 * (action**2).sum(dim=-1)
+    return _frame_velocity(obs, next_obs, 3) - 1e-4 * (action**2).sum(dim=-1)
 
 
-_LOCOMOTION_NOTE = "approximate: observed end-of-step x velocity instead of the env's finite difference over the frame"
+_LOCOMOTION_NOTE = "approximate: mean of observed start/end x velocity for the env's finite difference over the frame"
 
 REWARD_SPECS: dict[str, RewardSpec] = {
     "Pendulum-v1": RewardSpec(pendulum_reward, None),

@@ -9,21 +9,23 @@ import torch as th
 
 from sb3_psmpc.rewards import REWARD_SPECS, get_reward_spec
 
-# Max |ours - env| per step allowed. Exact ones differ only by float32 rounding of the observation; the
-# locomotion ones use the observed end-of-step x velocity where the env differentiates x over the 5-substep
-# frame (the velocity changes within the frame), measured below and printed.
+# Max and mean |ours - env| per step allowed. Exact ones differ only by float32 rounding of the observation.
+# The locomotion envs reward the x displacement over a frame of 4-5 substeps, and x is not observed: ours uses
+# the mean of the observed start and end velocities. Measured on 300 random steps, seed 0 (gymnasium 1.4,
+# mujoco 3.11): max/mean error HalfCheetah 0.76/0.15, Hopper 0.03/0.002, Walker2d 0.07/0.008, Swimmer 0.27/0.009,
+# against reward std 0.5-0.6; the end velocity alone gave 0.86/0.24, 0.13/0.04, 0.46/0.10, 0.47/0.12.
 TOLERANCE = {
-    "Pendulum-v1": 1e-4,
-    "MountainCarContinuous-v0": 1e-5,
-    "InvertedPendulum-v5": 0.0,
-    "Reacher-v5": 1e-5,
-    "Pusher-v5": 1e-5,
-    "HalfCheetah-v5": 1.5,
-    "Hopper-v5": 1.0,
-    "Walker2d-v5": 1.0,
-    "Swimmer-v5": 0.05,
+    "Pendulum-v1": (1e-4, 1e-5),
+    "MountainCarContinuous-v0": (1e-5, 1e-6),
+    "InvertedPendulum-v5": (0.0, 0.0),
+    "Reacher-v5": (1e-5, 1e-6),
+    "Pusher-v5": (1e-5, 1e-6),
+    "HalfCheetah-v5": (1.0, 0.2),
+    "Hopper-v5": (0.1, 0.01),
+    "Walker2d-v5": (0.15, 0.02),
+    "Swimmer-v5": (0.4, 0.02),
 }
-CORRELATION_MIN = {"HalfCheetah-v5": 0.9, "Hopper-v5": 0.9, "Walker2d-v5": 0.9, "Swimmer-v5": 0.9}
+CORRELATION_MIN = {"HalfCheetah-v5": 0.95, "Hopper-v5": 0.99, "Walker2d-v5": 0.99, "Swimmer-v5": 0.99}
 
 
 def collect(env_id: str, n_steps: int, seed: int = 0) -> tuple[np.ndarray, ...]:
@@ -53,7 +55,9 @@ def test_known_reward_matches_env(env_id: str) -> None:
     assert ours.shape == reward.shape
     err = np.abs(ours - reward)
     print(f"{env_id}: max |reward error| {err.max():.3g}, mean {err.mean():.3g} ({spec.note})")
-    assert err.max() <= TOLERANCE[env_id] + 1e-6
+    max_tol, mean_tol = TOLERANCE[env_id]
+    assert err.max() <= max_tol + 1e-6
+    assert err.mean() <= mean_tol + 1e-7
     if env_id in CORRELATION_MIN:
         assert np.corrcoef(ours, reward)[0, 1] >= CORRELATION_MIN[env_id]
     if spec.termination_fn is not None:

@@ -1,0 +1,294 @@
+"""One harness for PSMPC, MPC and SAC: same envs, seeds, ``EvalCallback`` protocol, CSV and markdown out.
+
+``python -m sb3_psmpc.compare --algos psmpc mpc sac --envs Pendulum-v1 --seeds 0 1 2 --out results/pendulum``
+
+Every run is an independent job (algo, env, seed, budget) executed in a local process pool. Each evaluation is
+``n_eval_episodes`` deterministic episodes on a separately seeded env; the wall-clock recorded beside it
+excludes the time spent evaluating, so curves against seconds show training cost only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import time
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.evaluation import evaluate_policy
+
+__all__ = [
+    "RunSpec",
+    "EvalRow",
+    "TimedEvalCallback",
+    "run_one",
+    "run_many",
+    "summarize",
+    "write_csv",
+    "read_csv",
+    "plot",
+    "main",
+]
+
+ALGOS = ("psmpc", "mpc", "sac")
+
+
+@dataclass
+class RunSpec:
+    """One training run of the comparison.
+
+    :param algo: ``"psmpc"``, ``"mpc"`` or ``"sac"``
+    :param env_id: gymnasium id
+    :param seed: seed of the algorithm and the training env (the eval env gets ``seed + 1000``)
+    :param budget: env steps of training
+    :param eval_freq: env steps between evaluations (the budget itself is always evaluated)
+    :param n_eval_episodes: deterministic episodes per evaluation
+    :param overrides: constructor kwargs replacing the YAML's (PSMPC/MPC) or SB3's defaults (SAC)
+    """
+
+    algo: str
+    env_id: str
+    seed: int
+    budget: int
+    eval_freq: int
+    n_eval_episodes: int = 10
+    overrides: dict[str, Any] = field(default_factory=dict)
+    log_dir: str | None = None
+
+
+@dataclass
+class EvalRow:
+    algo: str
+    env_id: str
+    seed: int
+    timesteps: int
+    train_seconds: float
+    eval_mean: float
+    eval_std: float
+
+
+def _make_model(spec: RunSpec, env: Any) -> Any:
+    if spec.algo in ("psmpc", "mpc"):
+        from sb3_psmpc import MPC, PSMPC, load_hyperparams
+
+        try:
+            kwargs = load_hyperparams(spec.env_id)
+        except KeyError:
+            kwargs = {}
+        kwargs.update(spec.overrides)
+        cls = PSMPC if spec.algo == "psmpc" else MPC
+        if spec.algo == "mpc":
+            kwargs.pop("exploration", None)
+        return cls("MlpPolicy", env, seed=spec.seed, tensorboard_log=spec.log_dir, **kwargs)
+    if spec.algo == "sac":
+        from stable_baselines3 import SAC
+
+        return SAC("MlpPolicy", env, seed=spec.seed, tensorboard_log=spec.log_dir, **spec.overrides)
+    raise ValueError(f"Unknown algo {spec.algo!r}; choose from {ALGOS}")
+
+
+class TimedEvalCallback(BaseCallback):
+    """Evaluate every ``eval_freq`` steps; record each result with the training wall-clock (evaluations excluded).
+
+    It does what SB3's ``EvalCallback`` does (deterministic ``evaluate_policy`` on a separate env) and keeps
+    every episode's return, so that the CSV holds the spread of each evaluation.
+    """
+
+    def __init__(self, spec: RunSpec, eval_env: Any, rows: list[EvalRow]) -> None:
+        super().__init__()
+        self.spec = spec
+        self.eval_env = eval_env
+        self.rows = rows
+        self.eval_seconds = 0.0
+        self.start = 0.0
+
+    def _on_training_start(self) -> None:
+        self.start = time.perf_counter()
+
+    def evaluate(self) -> None:
+        began = time.perf_counter()
+        returns, _ = evaluate_policy(
+            self.model,
+            self.eval_env,
+            n_eval_episodes=self.spec.n_eval_episodes,
+            deterministic=True,
+            return_episode_rewards=True,
+        )
+        train_seconds = began - self.start - self.eval_seconds
+        self.eval_seconds += time.perf_counter() - began
+        self.rows.append(
+            EvalRow(
+                self.spec.algo,
+                self.spec.env_id,
+                self.spec.seed,
+                self.num_timesteps,
+                round(train_seconds, 3),
+                float(np.mean(returns)),
+                float(np.std(returns)),
+            )
+        )
+        self.logger.record("eval/mean_reward", float(np.mean(returns)))
+
+    def _on_step(self) -> bool:
+        if self.spec.eval_freq > 0 and self.n_calls % self.spec.eval_freq == 0:
+            self.evaluate()
+        return True
+
+
+def run_one(spec: RunSpec) -> list[EvalRow]:
+    """Train one algorithm on one env and seed; evaluate every ``eval_freq`` steps and at the end."""
+    import torch as th
+    from stable_baselines3.common.env_util import make_vec_env
+
+    import sb3_psmpc.envs  # noqa: F401  (our own env ids)
+
+    if os.environ.get("SB3_PSMPC_THREADS"):
+        th.set_num_threads(int(os.environ["SB3_PSMPC_THREADS"]))
+    env = make_vec_env(spec.env_id, n_envs=1, seed=spec.seed)
+    eval_env = make_vec_env(spec.env_id, n_envs=1, seed=spec.seed + 1000)
+    rows: list[EvalRow] = []
+    callback = TimedEvalCallback(spec, eval_env, rows)
+    model = _make_model(spec, env)
+    model.learn(spec.budget, callback=callback)
+    if not rows or rows[-1].timesteps != model.num_timesteps:
+        callback.evaluate()
+    if spec.log_dir:
+        model.save(os.path.join(spec.log_dir, f"{spec.algo}_{spec.env_id.replace('/', '_')}_{spec.seed}"))
+    return rows
+
+
+def run_many(specs: Sequence[RunSpec], workers: int = 2) -> list[EvalRow]:
+    """Run jobs in a local process pool (``workers=1``: in this process)."""
+    if workers <= 1:
+        return [row for spec in specs for row in run_one(spec)]
+    os.environ.setdefault("SB3_PSMPC_THREADS", "1")  # one core per worker
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        return [row for rows in pool.map(run_one, specs) for row in rows]
+
+
+def write_csv(rows: Sequence[EvalRow], path: str) -> None:
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(EvalRow.__dataclass_fields__))
+        writer.writeheader()
+        for row in rows:
+            writer.writerow(asdict(row))
+
+
+def read_csv(path: str) -> list[EvalRow]:
+    with open(path) as f:
+        return [
+            EvalRow(
+                r["algo"],
+                r["env_id"],
+                int(r["seed"]),
+                int(r["timesteps"]),
+                float(r["train_seconds"]),
+                float(r["eval_mean"]),
+                float(r["eval_std"]),
+            )
+            for r in csv.DictReader(f)
+        ]
+
+
+def summarize(rows: Sequence[EvalRow]) -> str:
+    """Markdown table of the final evaluation of each (env, algo): mean and std over seeds, each seed, s/step."""
+    final: dict[tuple[str, str], dict[int, EvalRow]] = {}
+    for row in rows:
+        per_seed = final.setdefault((row.env_id, row.algo), {})
+        if row.seed not in per_seed or row.timesteps >= per_seed[row.seed].timesteps:
+            per_seed[row.seed] = row
+    lines = [
+        "| env | algo | steps | eval return (mean ± std over seeds) | per seed | train s / env step |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for (env_id, algo), per_seed in sorted(final.items()):
+        returns = np.array([r.eval_mean for r in per_seed.values()])
+        steps = max(r.timesteps for r in per_seed.values())
+        sec_per_step = np.mean([r.train_seconds / max(r.timesteps, 1) for r in per_seed.values()])
+        seeds = ", ".join(f"{s}: {r.eval_mean:.1f}" for s, r in sorted(per_seed.items()))
+        lines.append(
+            f"| {env_id} | {algo} | {steps} | {returns.mean():.1f} ± {returns.std():.1f} | {seeds} | {sec_per_step:.4f} |"
+        )
+    return "\n".join(lines)
+
+
+def plot(rows: Sequence[EvalRow], path: str) -> None:
+    """Return vs env steps and vs training seconds, mean ± std over seeds (the paper's Fig. 4)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    envs = sorted({r.env_id for r in rows})
+    fig, axes = plt.subplots(len(envs), 2, figsize=(11, 3.6 * len(envs)), squeeze=False)
+    for i, env_id in enumerate(envs):
+        for algo in sorted({r.algo for r in rows if r.env_id == env_id}):
+            runs = [r for r in rows if r.env_id == env_id and r.algo == algo]
+            steps = sorted({r.timesteps for r in runs})
+            mean, std, secs = [], [], []
+            for s in steps:
+                at = [r for r in runs if r.timesteps == s]
+                mean.append(np.mean([r.eval_mean for r in at]))
+                std.append(np.std([r.eval_mean for r in at]))
+                secs.append(np.mean([r.train_seconds for r in at]))
+            m, sd = np.array(mean), np.array(std)
+            for ax, x in ((axes[i, 0], steps), (axes[i, 1], secs)):
+                ax.plot(x, m, marker="o", label=algo)
+                ax.fill_between(x, m - sd, m + sd, alpha=0.2)
+        axes[i, 0].set(title=f"{env_id}: return vs env steps", xlabel="env steps", ylabel="eval return")
+        axes[i, 1].set(title=f"{env_id}: return vs training seconds", xlabel="seconds", xscale="log")
+        axes[i, 0].legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--algos", nargs="+", default=["psmpc", "mpc", "sac"], choices=ALGOS)
+    parser.add_argument("--envs", nargs="+", default=["Pendulum-v1"])
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--budget", type=int, default=None, help="env steps (default: the YAML's n_timesteps)")
+    parser.add_argument("--eval-freq", type=int, default=None, help="env steps between evaluations (default: budget/2)")
+    parser.add_argument("--n-eval-episodes", type=int, default=10)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--overrides", type=json.loads, default={}, help="JSON kwargs for PSMPC/MPC, e.g. '{\"horizon\": 10}'")
+    parser.add_argument("--out", default="results/compare")
+    parser.add_argument("--log-dir", default=None, help="TensorBoard logs and saved models go here")
+    args = parser.parse_args(argv)
+
+    from sb3_psmpc import load_hyperparams
+
+    specs = []
+    for env_id in args.envs:
+        try:
+            budget = args.budget or int(load_hyperparams(env_id, with_meta=True)["n_timesteps"])
+        except KeyError:
+            budget = args.budget or 10_000
+        eval_freq = args.eval_freq or max(budget // 2, 1)
+        for algo in args.algos:
+            for seed in args.seeds:
+                overrides = args.overrides if algo != "sac" else {}
+                specs.append(RunSpec(algo, env_id, seed, budget, eval_freq, args.n_eval_episodes, overrides, args.log_dir))
+    rows = run_many(specs, args.workers)
+    os.makedirs(args.out, exist_ok=True)
+    write_csv(rows, os.path.join(args.out, "results.csv"))
+    table = summarize(rows)
+    with open(os.path.join(args.out, "summary.md"), "w") as f:
+        f.write(table + "\n")
+    try:
+        plot(rows, os.path.join(args.out, "curves.png"))
+    except ImportError:
+        print("matplotlib not installed (pip install 'sb3-psmpc[plots]'): no plot written")
+    print(table)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,110 @@
+"""Each bad input gets an error that names the problem."""
+
+from __future__ import annotations
+
+import zipfile
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from conftest import PointEnv, point_reward
+from gymnasium import spaces
+
+from sb3_psmpc import PSMPC
+
+
+class SpaceEnv(gym.Env):
+    def __init__(self, observation_space: spaces.Space, action_space: spaces.Space | None = None) -> None:
+        self.observation_space = observation_space
+        self.action_space = action_space or spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return self.observation_space.sample(), {}
+
+    def step(self, action):
+        return self.observation_space.sample(), 0.0, False, False, {}
+
+
+@pytest.mark.parametrize(
+    "space,name",
+    [
+        (spaces.Discrete(4), "Discrete"),
+        (spaces.MultiDiscrete([3, 3]), "MultiDiscrete"),
+        (spaces.Box(0, 255, (32, 32, 3), np.uint8), "image"),
+        (spaces.Dict({"a": spaces.Box(-1, 1, (2,)), "b": spaces.Box(-1, 1, (2,))}), "FlattenObservation"),
+    ],
+)
+def test_unsupported_observation_spaces(space: spaces.Space, name: str) -> None:
+    with pytest.raises(ValueError, match=name) as info:
+        PSMPC("MlpPolicy", SpaceEnv(space), reward_fn=point_reward)
+    assert "Box" in str(info.value)
+
+
+def test_unsupported_action_space() -> None:
+    env = SpaceEnv(spaces.Box(-1, 1, (2,), np.float32), spaces.Discrete(3))
+    with pytest.raises(ValueError, match="Unsupported action space Discrete"):
+        PSMPC("MlpPolicy", env, reward_fn=point_reward)
+
+
+def test_nan_observation_names_the_step(tiny_kwargs) -> None:
+    model = PSMPC("MlpPolicy", PointEnv(nan_at=25), reward_fn=point_reward, **tiny_kwargs)
+    with pytest.raises(ValueError, match=r"NaN or inf .* \(step 25\)"):
+        model.learn(100)
+    assert model.replay_buffer.num_transitions() == 24  # nothing corrupt was stored
+
+
+def test_reward_fn_wrong_shape(tiny_kwargs) -> None:
+    def column_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+        return -(next_obs[:, :1] ** 2)  # (N, 1) instead of (N,)
+
+    with pytest.raises(ValueError, match=r"shape \(batch,\).*expected \(4,\)"):
+        PSMPC("MlpPolicy", PointEnv(), reward_fn=column_reward, **tiny_kwargs)
+
+
+def test_bad_option_values() -> None:
+    with pytest.raises(ValueError, match="exploration"):
+        PSMPC("MlpPolicy", "Pendulum-v1", exploration="ucb")
+    with pytest.raises(ValueError, match="propagation"):
+        PSMPC("MlpPolicy", "Pendulum-v1", propagation="fixed")
+    with pytest.raises(ValueError, match="multiple of ensemble_size"):
+        PSMPC("MlpPolicy", "Pendulum-v1", ensemble_size=3, num_particles=4)
+
+
+@pytest.fixture
+def saved_model(tiny_kwargs, tmp_path):
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, **tiny_kwargs)
+    model.learn(60)
+    path = tmp_path / "model.zip"
+    model.save(path)
+    return path
+
+
+def test_truncated_save_file(saved_model) -> None:
+    data = saved_model.read_bytes()
+    saved_model.write_bytes(data[: len(data) // 2])
+    with pytest.raises(ValueError, match="truncated or corrupt|zip"):
+        PSMPC.load(saved_model)
+
+
+def test_corrupt_weights_in_save_file(saved_model, tmp_path) -> None:
+    broken = tmp_path / "broken.zip"
+    with zipfile.ZipFile(saved_model) as src, zipfile.ZipFile(broken, "w") as dst:
+        for item in src.infolist():
+            payload = src.read(item.filename)
+            if item.filename == "policy.pth":
+                payload = payload[: len(payload) // 3]
+            dst.writestr(item, payload)
+    with pytest.raises(ValueError, match="truncated or corrupt"):
+        PSMPC.load(broken)
+
+
+def test_missing_weights_in_save_file(saved_model, tmp_path) -> None:
+    broken = tmp_path / "no_weights.zip"
+    with zipfile.ZipFile(saved_model) as src, zipfile.ZipFile(broken, "w") as dst:
+        for item in src.infolist():
+            if item.filename != "policy.pth":
+                dst.writestr(item, src.read(item.filename))
+    with pytest.raises(ValueError, match="truncated or corrupt"):
+        PSMPC.load(broken)

@@ -1,0 +1,91 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch as th
+
+from sb3_psmpc.dynamics import ProbabilisticEnsemble
+
+
+def linear_data(n: int, noise: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    obs = rng.uniform(-1, 1, size=(n, 2)).astype(np.float32)
+    act = rng.uniform(-1, 1, size=(n, 1)).astype(np.float32)
+    delta = np.stack([0.1 * obs[:, 1], -0.2 * obs[:, 0] + 0.5 * act[:, 0]], axis=1)
+    next_obs = obs + delta + noise * rng.standard_normal((n, 2)).astype(np.float32)
+    return obs, act, next_obs.astype(np.float32)
+
+
+def test_batched_forward_equals_each_member_alone() -> None:
+    th.manual_seed(0)
+    ens = ProbabilisticEnsemble(3, 2, ensemble_size=4, hidden_sizes=(16, 16))
+    x = th.randn(4, 7, 5)
+    mean, logvar = ens(x)
+    for m in range(4):
+        h = x[m]
+        for i in range(3):
+            h = h @ ens.weights[i][m] + ens.biases[i][m]
+            if i < 2:
+                h = th.nn.functional.silu(h)
+        mu, raw = h.split(3, dim=-1)
+        th.testing.assert_close(mean[m], mu)
+        th.testing.assert_close(logvar[m], ens._bound_logvar(raw, ens.max_logvar[0], ens.min_logvar[0]))
+    assert bool((logvar <= ens.max_logvar).all()) and bool((logvar >= ens.min_logvar).all())
+
+
+def test_folded_normalizer_is_exact() -> None:
+    th.manual_seed(0)
+    ens = ProbabilisticEnsemble(3, 2, ensemble_size=3, hidden_sizes=(16,))
+    obs, act = np.random.default_rng(0).normal(5.0, 3.0, size=(100, 3)), np.random.default_rng(1).normal(size=(100, 2))
+    ens.fit_normalizer(obs, act)
+    o, a = th.as_tensor(obs[:10], dtype=th.float32), th.as_tensor(act[:10], dtype=th.float32)
+    ref_mean, ref_logvar = ens.predict(o, a)
+    pw = ens.planning_weights(th.arange(3))
+    mean, logvar = ens.rollout_step(pw, th.cat([o, a], -1).unsqueeze(0).expand(3, -1, -1).contiguous())
+    th.testing.assert_close(mean, ref_mean, rtol=1e-4, atol=1e-5)
+    th.testing.assert_close(logvar, ref_logvar, rtol=1e-4, atol=1e-5)
+    # One selected member through the single-matrix path gives that member's rows.
+    pw1 = ens.planning_weights(th.tensor([2]))
+    mean1, _ = ens.rollout_step(pw1, th.cat([o, a], -1).unsqueeze(0))
+    th.testing.assert_close(mean1[0], ref_mean[2], rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("loss_type", ["nll", "mse"])
+def test_fit_learns_linear_dynamics_and_noise(loss_type: str) -> None:
+    th.manual_seed(0)
+    noise = 0.05
+    obs, act, next_obs = linear_data(2000, noise)
+    ens = ProbabilisticEnsemble(2, 1, ensemble_size=3, hidden_sizes=(64, 64))
+    before = ens.fit(obs, act, next_obs, epochs=0, rng=np.random.default_rng(0)).holdout_mse
+    report = ens.fit(
+        obs, act, next_obs, epochs=60, batch_size=64, loss_type=loss_type, patience=60, rng=np.random.default_rng(0)
+    )
+    assert report.holdout_mse < 0.2 * before
+    # The noise floor is noise^2 = 0.0025; a good fit sits close to it.
+    assert report.holdout_mse < 2.5 * noise**2
+    assert report.n_holdout == 200 and report.n_train == 1800
+    assert bool(ens.fitted)
+    if loss_type == "nll":
+        # Aleatoric: the predicted std approaches the true noise std (Eq. 4-5 fit the variance).
+        assert 0.5 * noise < report.aleatoric_std < 2.0 * noise
+
+
+def test_epistemic_uncertainty_grows_away_from_data() -> None:
+    th.manual_seed(0)
+    obs, act, next_obs = linear_data(500, 0.01)
+    ens = ProbabilisticEnsemble(2, 1, ensemble_size=5, hidden_sizes=(64, 64))
+    ens.fit(obs, act, next_obs, epochs=40, batch_size=64, rng=np.random.default_rng(0))
+    with th.no_grad():
+        near_epi, _ = ens.uncertainty(th.zeros(50, 2), th.zeros(50, 1))
+        far_epi, _ = ens.uncertainty(th.full((50, 2), 8.0), th.full((50, 1), 8.0))
+    assert float(far_epi.mean()) > 5 * float(near_epi.mean())
+
+
+def test_learned_reward_needs_rewards() -> None:
+    ens = ProbabilisticEnsemble(2, 1, ensemble_size=2, hidden_sizes=(8,), learn_reward=True)
+    obs, act, next_obs = linear_data(50, 0.0)
+    assert ens.out_dim == 3
+    with pytest.raises(ValueError, match="learns the reward"):
+        ens.fit(obs, act, next_obs)
+    report = ens.fit(obs, act, next_obs, rewards=-(obs[:, 0] ** 2), epochs=2)
+    assert np.isfinite(report.holdout_mse)

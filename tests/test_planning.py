@@ -1,0 +1,168 @@
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch as th
+
+from sb3_psmpc.dynamics import ProbabilisticEnsemble
+from sb3_psmpc.planning import (
+    CEMOptimizer,
+    ICEMOptimizer,
+    Planner,
+    RandomShootingOptimizer,
+    TrajectoryEvaluator,
+    colored_noise,
+)
+
+LOW, HIGH = th.tensor([-1.0, -1.0]), th.tensor([1.0, 1.0])
+
+
+def quadratic_objective(target: th.Tensor):
+    def objective(samples: th.Tensor) -> th.Tensor:  # (E, N, H, A) -> (E, N)
+        return -((samples - target) ** 2).sum(dim=(-1, -2))
+
+    return objective
+
+
+@pytest.mark.parametrize(
+    "optimizer,tol",
+    [
+        (CEMOptimizer(population_size=300, num_elites=30, iterations=8), 0.05),
+        (ICEMOptimizer(population_size=300, num_elites=30, iterations=8, beta=0.0), 0.05),
+        (RandomShootingOptimizer(population_size=4000), 0.6),
+    ],
+)
+def test_optimizer_finds_quadratic_optimum(optimizer, tol: float) -> None:
+    th.manual_seed(0)
+    target = th.tensor([[0.3, -0.6], [0.5, 0.0], [-0.2, 0.9]])  # (H=3, A=2), inside the bounds
+    init = th.zeros(2, 3, 2)  # two envs solved at once
+    result = optimizer.optimize(quadratic_objective(target), init, LOW, HIGH, generator=th.Generator().manual_seed(1))
+    assert result.solution.shape == (2, 3, 2)
+    assert float((result.solution - target).abs().max()) < tol
+    assert bool((result.solution >= LOW).all() and (result.solution <= HIGH).all())
+
+
+def test_cem_respects_bounds_when_optimum_is_outside() -> None:
+    target = th.full((4, 2), 3.0)
+    g = th.Generator().manual_seed(0)
+    clipped = CEMOptimizer(200, 20, 10).optimize(quadratic_objective(target), th.zeros(1, 4, 2), LOW, HIGH, generator=g)
+    shrunk = CEMOptimizer(200, 20, 10, bound_handling="shrink").optimize(
+        quadratic_objective(target), th.zeros(1, 4, 2), LOW, HIGH, generator=g
+    )
+    for result in (clipped, shrunk):
+        assert bool((result.solution <= HIGH + 1e-6).all())
+    assert float(clipped.solution.mean()) > 0.95  # at the upper bound
+    assert float(shrunk.solution.mean()) < float(clipped.solution.mean())  # PETS' rule creeps towards it
+
+
+def test_colored_noise_is_time_correlated() -> None:
+    g = th.Generator().manual_seed(0)
+    white = colored_noise(0.0, (200, 1), 32, g)
+    red = colored_noise(2.5, (200, 1), 32, g)
+    assert white.shape == red.shape == (200, 32, 1)
+
+    def lag1(x: th.Tensor) -> float:
+        return float((x[:, 1:] * x[:, :-1]).mean() / (x * x).mean())
+
+    assert abs(lag1(white)) < 0.15
+    assert lag1(red) > 0.7
+
+
+def constant_ensemble(members: int = 2, step: float = 1.0) -> ProbabilisticEnsemble:
+    """Every member predicts delta = (step, 0) with (almost) no noise, whatever the input."""
+    ens = ProbabilisticEnsemble(2, 1, ensemble_size=members, hidden_sizes=(4,))
+    with th.no_grad():
+        for w in ens.weights:
+            w.zero_()
+        for b in ens.biases:
+            b.zero_()
+        ens.biases[-1][:, :, 0] = step
+        ens.biases[-1][:, :, 2:] = -30.0  # log-variance: pinned at its lower soft bound
+    return ens
+
+
+def test_no_reward_after_predicted_termination() -> None:
+    ens = constant_ensemble()
+    ones = lambda o, a, n: th.ones(o.shape[0])  # noqa: E731
+    terminal = lambda o, a, n: n[:, 0] > 2.5  # noqa: E731
+    ev = TrajectoryEvaluator(ens, ones, terminal, num_particles=2, propagation="tsinf")
+    returns = ev.evaluate(th.zeros(1, 2), th.zeros(1, 3, 10, 1))
+    # x: 0 -> 1 -> 2 -> 3 (terminal, its reward counts) and nothing after.
+    th.testing.assert_close(returns, th.full((1, 3), 3.0))
+    ev_free = TrajectoryEvaluator(ens, ones, None, num_particles=2, propagation="tsinf")
+    th.testing.assert_close(ev_free.evaluate(th.zeros(1, 2), th.zeros(1, 3, 10, 1)), th.full((1, 3), 10.0))
+
+
+def test_propagation_modes_agree_when_members_agree() -> None:
+    th.manual_seed(0)
+    ens = ProbabilisticEnsemble(2, 1, ensemble_size=3, hidden_sizes=(16,))
+    with th.no_grad():
+        for params in (ens.weights, ens.biases):
+            for p in params:
+                p[1:] = p[0]  # identical members
+        ens.min_logvar.fill_(-40.0)
+        ens.biases[-1][:, :, 2:] = -40.0  # no aleatoric noise to speak of
+    reward = lambda o, a, n: -(n**2).sum(-1)  # noqa: E731
+    obs, acts = th.randn(2, 2), th.rand(2, 5, 4, 1) * 2 - 1
+    results = {}
+    for mode in ("ts1", "tsinf", "expectation"):
+        ev = TrajectoryEvaluator(ens, reward, None, num_particles=6, propagation=mode)
+        results[mode] = ev.evaluate(obs, acts, generator=th.Generator().manual_seed(0))
+        assert results[mode].shape == (2, 5)
+    results["fixed"] = TrajectoryEvaluator(ens, reward, None, num_particles=6).evaluate(obs, acts, th.tensor([0, 2]))
+    for mode in ("ts1", "expectation", "fixed"):
+        th.testing.assert_close(results[mode], results["tsinf"], rtol=1e-4, atol=1e-4)
+
+
+def test_fixed_member_is_that_member_alone() -> None:
+    th.manual_seed(0)
+    ens = ProbabilisticEnsemble(2, 1, ensemble_size=3, hidden_sizes=(16,))
+    single = copy.deepcopy(ens)
+    single.ensemble_size = 1
+    with th.no_grad():
+        for name, p in list(single.named_parameters()):
+            if name.startswith(("weights", "biases")):
+                p.data = p.data[1:2].clone()
+    reward = lambda o, a, n: -(n**2).sum(-1)  # noqa: E731
+    obs, acts = th.randn(1, 2), th.rand(1, 7, 4, 1)
+    got = TrajectoryEvaluator(ens, reward, None, 6).evaluate(obs, acts, th.tensor([1]), th.Generator().manual_seed(3))
+    ref = TrajectoryEvaluator(single, reward, None, 6, "tsinf").evaluate(obs, acts, None, th.Generator().manual_seed(3))
+    th.testing.assert_close(got, ref)
+
+
+def test_wrong_reward_shape_is_named() -> None:
+    ens = constant_ensemble()
+    bad = lambda o, a, n: th.ones(o.shape[0], 1)  # noqa: E731
+    ev = TrajectoryEvaluator(ens, bad, None, 2)
+    with pytest.raises(ValueError, match=r"shape \(batch,\)"):
+        ev.evaluate(th.zeros(1, 2), th.zeros(1, 3, 2, 1))
+
+
+def test_particles_must_split_over_members() -> None:
+    with pytest.raises(ValueError, match="multiple of ensemble_size"):
+        TrajectoryEvaluator(constant_ensemble(3), lambda o, a, n: o[:, 0], None, 4, "tsinf")
+
+
+@pytest.mark.parametrize("n_envs", [1, 3])
+def test_planner_batches_envs(n_envs: int) -> None:
+    ens = constant_ensemble()
+    # Reward favours action +1 on env 0 and -1 elsewhere: every env must get its own plan from one call.
+    sign = th.tensor([1.0] + [-1.0] * (n_envs - 1))
+
+    def reward(o: th.Tensor, a: th.Tensor, n: th.Tensor) -> th.Tensor:
+        rows_per_env = o.shape[0] // n_envs
+        return a[:, 0] * sign.repeat_interleave(rows_per_env)
+
+    planner = Planner(
+        TrajectoryEvaluator(ens, reward, None, 2), CEMOptimizer(64, 8, 4), th.tensor([-1.0]), th.tensor([1.0]), 3
+    )
+    result = planner.plan(th.zeros(n_envs, 2), planner.initial_mean(n_envs), members=th.zeros(n_envs, dtype=th.long))
+    assert result.solution.shape == (n_envs, 3, 1)
+    first = result.solution[:, 0, 0]
+    assert float(first[0]) > 0.5
+    if n_envs > 1:
+        assert bool((first[1:] < -0.5).all())
+    shifted = planner.shift(result.next_mean)
+    th.testing.assert_close(shifted[:, :-1], result.next_mean[:, 1:])
+    th.testing.assert_close(shifted[:, -1], th.zeros(n_envs, 1))

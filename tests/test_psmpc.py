@@ -1,0 +1,226 @@
+"""PSMPC/MPC through SB3's machinery: learn, callbacks, predict state, save/load, VecEnvs."""
+
+from __future__ import annotations
+
+import os
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from conftest import PointEnv, point_reward
+from stable_baselines3 import SAC
+from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback, EvalCallback
+from stable_baselines3.common.env_checker import check_env
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.evaluation import evaluate_policy
+
+from sb3_psmpc import MPC, PSMPC, load_hyperparams
+
+
+class HookRecorder(BaseCallback):
+    def __init__(self, stop_at: int | None = None) -> None:
+        super().__init__()
+        self.calls: dict[str, int] = {}
+        self.stop_at = stop_at
+
+    def _hit(self, name: str) -> None:
+        self.calls[name] = self.calls.get(name, 0) + 1
+
+    def _on_training_start(self) -> None:
+        self._hit("training_start")
+
+    def _on_rollout_start(self) -> None:
+        self._hit("rollout_start")
+
+    def _on_step(self) -> bool:
+        self._hit("step")
+        return self.stop_at is None or self.n_calls < self.stop_at
+
+    def _on_rollout_end(self) -> None:
+        self._hit("rollout_end")
+
+    def _on_training_end(self) -> None:
+        self._hit("training_end")
+
+
+def test_envs_used_pass_checkers() -> None:
+    check_env(PointEnv())
+    for env_id in ("Pendulum-v1", "InvertedPendulum-v5"):
+        check_env(gym.make(env_id).unwrapped)
+
+
+def test_learn_pendulum_smoke_logs_and_hooks(tiny_kwargs, tmp_path) -> None:
+    hooks = HookRecorder()
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, tensorboard_log=str(tmp_path), **tiny_kwargs)
+    model.learn(450, callback=hooks, progress_bar=True)
+    assert model.num_timesteps == 450
+    assert hooks.calls["step"] == 450
+    for hook in ("training_start", "rollout_start", "rollout_end", "training_end"):
+        assert hooks.calls.get(hook, 0) >= 1, hook
+    # learning_starts=50 then a refit after each of the episodes that ended at 200 and 400 steps.
+    assert model._n_updates == 3
+    assert model.replay_buffer.num_transitions() == 450
+    logged = model.logger.name_to_value
+    assert "train/holdout_mse" in logged or model._n_updates > 0
+    events = [f for _, _, files in os.walk(tmp_path) for f in files if f.startswith("events.out.tfevents")]
+    assert events, "TensorBoard events were written"
+
+
+def test_on_step_false_stops_training(tiny_kwargs) -> None:
+    hooks = HookRecorder(stop_at=30)
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, **tiny_kwargs)
+    model.learn(1000, callback=hooks)
+    assert model.num_timesteps == 30
+    assert hooks.calls["training_end"] == 1
+
+
+def test_learn_mujoco_env_and_sb3_tools(tiny_kwargs, tmp_path) -> None:
+    env = make_vec_env("InvertedPendulum-v5", n_envs=1, seed=0)
+    eval_env = make_vec_env("InvertedPendulum-v5", n_envs=1, seed=1)
+    eval_cb = EvalCallback(eval_env, n_eval_episodes=2, eval_freq=150, log_path=str(tmp_path), deterministic=True, verbose=0)
+    ckpt = CheckpointCallback(save_freq=150, save_path=str(tmp_path / "ckpt"), save_replay_buffer=True)
+    model = MPC("MlpPolicy", env, seed=0, **tiny_kwargs)
+    assert model.env_id == "InvertedPendulum-v5" and model.exploration == "none"
+    model.learn(300, callback=[eval_cb, ckpt])
+    assert len(eval_cb.evaluations_results) == 2
+    saved = sorted(os.listdir(tmp_path / "ckpt"))
+    assert any(f.endswith("_steps.zip") for f in saved) and any("replay_buffer" in f for f in saved)
+    buffer_file = next(f for f in saved if "replay_buffer" in f)
+    fresh = MPC("MlpPolicy", env, seed=0, **tiny_kwargs)
+    fresh.load_replay_buffer(str(tmp_path / "ckpt" / buffer_file))
+    # SB3's order (as SAC): callbacks run before the step's transition is stored.
+    assert fresh.replay_buffer.num_transitions() in (149, 299)
+
+
+def test_psmpc_learns_the_point_task(tiny_kwargs) -> None:
+    """A real (small) learning check: after a few episodes the planner holds the point near 0, random does not."""
+    kwargs = {**tiny_kwargs, "horizon": 8, "population_size": 64, "num_elites": 8, "cem_iterations": 3, "model_epochs": 15}
+    model = PSMPC("MlpPolicy", PointEnv(), reward_fn=point_reward, seed=1, **kwargs)
+    model.learn(400)
+    env = PointEnv()
+    env.reset(seed=5)
+    planned, _ = evaluate_policy(model, env, n_eval_episodes=3, deterministic=True)
+    rng = np.random.default_rng(0)
+
+    def baseline(act) -> float:
+        env.reset(seed=5)
+        returns = []
+        for _ in range(3):
+            obs, total, done = env.reset()[0], 0.0, False
+            while not done:
+                obs, r, term, trunc, _ = env.step(act(obs))
+                total += r
+                done = term or trunc
+            returns.append(total)
+        return float(np.mean(returns))
+
+    random_return = baseline(lambda obs: rng.uniform(-1, 1, 1))
+    idle_return = baseline(lambda obs: np.zeros(1))
+    print(f"point task: planner {planned:.2f}, random {random_return:.2f}, zero action {idle_return:.2f}")
+    assert planned > random_return + 1.0
+    assert planned > idle_return + 1.0
+
+
+def test_thompson_member_fixed_per_episode(tiny_kwargs) -> None:
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, **{**tiny_kwargs, "ensemble_size": 4, "num_particles": 4})
+    model.learn(60)
+    obs = np.zeros((1, 3), dtype=np.float32)
+    _, state = model.policy.plan(obs, None, np.array([True]), thompson=True)
+    member = state[1][0]
+    assert 0 <= member < 4
+    for _ in range(5):
+        _, state = model.policy.plan(obs, state, np.array([False]), thompson=True)
+        assert state[1][0] == member
+    drawn = set()
+    for _ in range(40):
+        _, state = model.policy.plan(obs, state, np.array([True]), thompson=True)
+        drawn.add(int(state[1][0]))
+    assert drawn == {0, 1, 2, 3}  # j ~ Unif(1..M)
+    _, state = model.policy.plan(obs, state, np.array([True]), thompson=False)
+    assert state[1][0] == -1  # plain MPC / evaluation plans with the whole ensemble
+
+
+def test_predict_state_warm_start_and_determinism(tiny_kwargs) -> None:
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, **tiny_kwargs)
+    model.learn(60)
+    obs = np.array([1.0, 0.0, 0.5], dtype=np.float32)
+    a1, s1 = model.predict(obs, deterministic=True)
+    a2, _ = model.predict(obs, deterministic=True)
+    np.testing.assert_array_equal(a1, a2)  # no state: a pure function of weights and observation
+    assert a1.shape == (1,)
+    plan, members, _ = s1
+    assert plan.shape == (1, tiny_kwargs["horizon"], 1) and members.tolist() == [-1]
+    a3, s3 = model.predict(obs, state=s1, episode_start=np.array([False]), deterministic=True)
+    a4, _ = model.predict(obs, state=s1, episode_start=np.array([True]), deterministic=True)
+    np.testing.assert_array_equal(a4, a1)  # episode start resets the warm start
+    batch, state = model.predict(np.stack([obs, obs]), deterministic=True)
+    assert batch.shape == (2, 1) and state[0].shape[0] == 2
+
+
+def test_save_load_roundtrip_identical_actions_and_continue(tiny_kwargs, tmp_path) -> None:
+    env = make_vec_env("Pendulum-v1", n_envs=1, seed=0)
+    model = PSMPC("MlpPolicy", env, seed=0, **tiny_kwargs)
+    model.learn(250)
+    obs = env.reset()
+    actions, _ = model.predict(obs, deterministic=True)
+    path = tmp_path / "psmpc.zip"
+    model.save(path)
+    loaded = PSMPC.load(path, env=env)
+    assert loaded.horizon == model.horizon and loaded.exploration == "thompson"
+    for key, value in model.policy.state_dict().items():
+        th.testing.assert_close(loaded.policy.state_dict()[key], value, msg=key)
+    assert bool(loaded.policy.ensemble.fitted)
+    th.testing.assert_close(loaded.policy.ensemble.input_std, model.policy.ensemble.input_std)
+    assert loaded.policy.model_optimizer.state_dict()["state"], "Adam moments restored"
+    loaded_actions, _ = loaded.predict(obs, deterministic=True)
+    np.testing.assert_array_equal(loaded_actions, actions)
+    params = loaded.get_parameters()
+    assert set(params) == {"policy", "policy.model_optimizer"}
+    loaded.set_env(env)
+    loaded.learn(100, reset_num_timesteps=False)
+    assert loaded.num_timesteps == 350
+
+
+def test_n_envs_batched_learning(tiny_kwargs) -> None:
+    env = make_vec_env("Pendulum-v1", n_envs=2, seed=0)
+    model = PSMPC("MlpPolicy", env, seed=0, **tiny_kwargs)
+    model.learn(120)
+    assert model.replay_buffer.num_transitions() == 120
+    members = model._plan_state[1]
+    assert members.shape == (2,) and (members >= 0).all()
+
+
+def test_sac_in_the_same_harness(tiny_kwargs) -> None:
+    """SAC and PSMPC take the same env, callbacks and evaluation."""
+    env = make_vec_env("Pendulum-v1", n_envs=1, seed=0)
+    for algo in (PSMPC("MlpPolicy", env, seed=0, **tiny_kwargs), SAC("MlpPolicy", env, seed=0, learning_starts=20)):
+        algo.learn(60, callback=HookRecorder())
+        mean, _ = evaluate_policy(algo, env, n_eval_episodes=1)
+        assert np.isfinite(mean)
+
+
+def test_learned_reward_for_unknown_env_warns(tiny_kwargs) -> None:
+    with pytest.warns(UserWarning, match="LEARN the reward"):
+        model = PSMPC("MlpPolicy", PointEnv(), seed=0, **tiny_kwargs)
+    assert model.policy.ensemble.learn_reward and model.policy.ensemble.out_dim == 3
+    model.learn(90)
+    action, _ = model.predict(np.zeros(2, dtype=np.float32), deterministic=True)
+    assert action.shape == (1,)
+
+
+def test_yaml_hyperparams() -> None:
+    kwargs = load_hyperparams("Pendulum-v1")
+    assert "n_timesteps" not in kwargs and kwargs["horizon"] > 0
+    assert load_hyperparams("Pendulum-v1", with_meta=True)["n_timesteps"] == 2000
+    model = PSMPC("MlpPolicy", "Pendulum-v1", **kwargs)
+    assert model.policy.net_arch == kwargs["policy_kwargs"]["net_arch"]
+    with pytest.raises(KeyError, match="available"):
+        load_hyperparams("NoSuchEnv-v0")
+
+
+def test_class_defaults_are_pets() -> None:
+    model = PSMPC("MlpPolicy", "Pendulum-v1")
+    assert (model.ensemble_size, model.horizon, model.population_size, model.num_elites) == (5, 30, 500, 50)
+    assert (model.cem_iterations, model.num_particles) == (5, 20)
+    assert model.policy.net_arch == [200, 200, 200, 200] and model.policy.activation == "silu"
