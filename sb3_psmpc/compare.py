@@ -15,7 +15,7 @@ import json
 import os
 import time
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -163,13 +163,28 @@ def run_one(spec: RunSpec) -> list[EvalRow]:
     return rows
 
 
-def run_many(specs: Sequence[RunSpec], workers: int = 2) -> list[EvalRow]:
-    """Run jobs in a local process pool (``workers=1``: in this process)."""
+def run_many(specs: Sequence[RunSpec], workers: int = 2, csv_path: str | None = None) -> list[EvalRow]:
+    """Run jobs in a local process pool (``workers=1``: in this process), in the order given.
+
+    With ``csv_path``, the CSV is rewritten as each job finishes, so a long sweep keeps what it has done.
+    """
+    rows: list[EvalRow] = []
+
+    def done(job_rows: list[EvalRow]) -> None:
+        rows.extend(job_rows)
+        if csv_path:
+            write_csv(rows, csv_path)
+
     if workers <= 1:
-        return [row for spec in specs for row in run_one(spec)]
+        for spec in specs:
+            done(run_one(spec))
+        return rows
     os.environ.setdefault("SB3_PSMPC_THREADS", "1")  # one core per worker
     with ProcessPoolExecutor(max_workers=workers) as pool:
-        return [row for rows in pool.map(run_one, specs) for row in rows]
+        futures = [pool.submit(run_one, spec) for spec in specs]
+        for future in as_completed(futures):
+            done(future.result())
+    return rows
 
 
 def write_csv(rows: Sequence[EvalRow], path: str) -> None:
@@ -277,9 +292,8 @@ def main(argv: Sequence[str] | None = None) -> None:
             for seed in args.seeds:
                 overrides = args.overrides if algo != "sac" else {}
                 specs.append(RunSpec(algo, env_id, seed, budget, eval_freq, args.n_eval_episodes, overrides, args.log_dir))
-    rows = run_many(specs, args.workers)
     os.makedirs(args.out, exist_ok=True)
-    write_csv(rows, os.path.join(args.out, "results.csv"))
+    rows = run_many(specs, args.workers, csv_path=os.path.join(args.out, "results.csv"))
     table = summarize(rows)
     with open(os.path.join(args.out, "summary.md"), "w") as f:
         f.write(table + "\n")

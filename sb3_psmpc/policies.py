@@ -21,7 +21,7 @@ from stable_baselines3.common.policies import BasePolicy
 from sb3_psmpc.dynamics import ProbabilisticEnsemble
 from sb3_psmpc.planning import PROPAGATIONS, Planner, TrajectoryEvaluator, make_optimizer
 
-__all__ = ["MPCPolicy", "PlanState"]
+__all__ = ["MPCPolicy", "ActorPolicy", "PlanState"]
 
 PlanState = tuple[np.ndarray, np.ndarray, np.ndarray]
 TransitionFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
@@ -57,6 +57,8 @@ class MPCPolicy(BasePolicy):
     :param planning_dtype: ``"float32"`` or ``"bfloat16"`` for the rollout matmuls
     :param model_learning_rate: Adam rate of the ensemble
     :param weight_decay: L2 weight decay of the ensemble
+    :param actor_kwargs: arguments of the distilled :class:`ActorPolicy` (``net_arch``, ``learning_rate``, ...);
+        ``None``: no actor (distillation off)
     """
 
     def __init__(
@@ -82,6 +84,7 @@ class MPCPolicy(BasePolicy):
         planning_dtype: str = "float32",
         model_learning_rate: float = 1e-3,
         weight_decay: float = 5e-5,
+        actor_kwargs: dict[str, Any] | None = None,
     ) -> None:
         super().__init__(observation_space, action_space)
         assert isinstance(observation_space, spaces.Box) and isinstance(action_space, spaces.Box)
@@ -129,9 +132,15 @@ class MPCPolicy(BasePolicy):
         )
         self.plan_seconds = 0.0
         self.plan_calls = 0
+        self.actor_kwargs = dict(actor_kwargs) if actor_kwargs is not None else None
+        # The distilled policy (Sec. IV-C); a submodule, so its weights are part of this policy's state dict.
+        self.actor: ActorPolicy | None = (
+            ActorPolicy(observation_space, action_space, **self.actor_kwargs) if self.actor_kwargs is not None else None
+        )
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
-        data = super()._get_constructor_parameters()
+        # Only our own arguments (SB3's base adds normalize_images, which these policies do not take).
+        data: dict[str, Any] = dict(observation_space=self.observation_space, action_space=self.action_space)
         data.update(
             net_arch=self.net_arch,
             activation=self.activation,
@@ -151,6 +160,7 @@ class MPCPolicy(BasePolicy):
             planning_dtype=self.planning_dtype,
             model_learning_rate=self.model_learning_rate,
             weight_decay=self.weight_decay,
+            actor_kwargs=self.actor_kwargs,
         )
         return data
 
@@ -231,6 +241,38 @@ class MPCPolicy(BasePolicy):
         self.plan_calls += n_envs
         return action, next_state
 
+    def label_states(self, states: np.ndarray, relabel: str = "ensemble-mean", chunk: int = 16) -> np.ndarray:
+        """The planner's action at each state, to supervise the actor (Eq. 7).
+
+        ``"ensemble-mean"``: the paper's label ``P(x) = 1/M sum_j P_j(x)``, the first actions of M plans, one per
+        member, averaged (M plans a state, batched as M x chunk envs of one planner call). ``"member"``: the plan
+        of one random member (1/M of the cost).
+
+        :param states: ``(N, obs_dim)`` raw observations
+        """
+        if relabel not in ("ensemble-mean", "member"):
+            raise ValueError(f"relabel must be 'ensemble-mean' or 'member' here, got {relabel!r}")
+        n_members = self.ensemble_size
+        labels = []
+        for start in range(0, len(states), chunk):
+            block = np.asarray(states[start : start + chunk], dtype=np.float32)
+            if relabel == "ensemble-mean":
+                obs = np.repeat(block, n_members, axis=0)
+                members = np.tile(np.arange(n_members), len(block))
+            else:
+                obs, members = block, np.random.randint(n_members, size=len(block))
+            result = self.planner.plan(
+                th.as_tensor(obs, device=self.device),
+                self.planner.initial_mean(len(obs)),
+                None,
+                th.as_tensor(members, device=self.device),
+            )
+            first = th.maximum(th.minimum(result.solution[:, 0], self.action_high), self.action_low)
+            if relabel == "ensemble-mean":
+                first = first.reshape(len(block), n_members, -1).mean(dim=1)
+            labels.append(first.cpu().numpy())
+        return np.concatenate(labels, axis=0)
+
     def _predict(self, observation: th.Tensor, deterministic: bool = False) -> th.Tensor:
         action, _ = self.plan(observation.cpu().numpy().reshape(-1, self.obs_dim), deterministic=deterministic)
         return th.as_tensor(action)
@@ -252,3 +294,117 @@ class MPCPolicy(BasePolicy):
         if not vectorized:
             action = action[0]
         return action, next_state
+
+
+class ActorPolicy(BasePolicy):
+    """The distilled planner (paper Sec. IV-C): a Gaussian MLP policy ``p(u | x; gamma)`` trained by Eq. 7.
+
+    The Gaussian lives in actions rescaled to ``[-1, 1]``; its mean is a ``tanh`` so it stays inside the bounds,
+    and samples are clipped to them, as the planner clips its own. A standard SB3 policy: ``save``,
+    ``ActorPolicy.load(path)`` and ``evaluate_policy(actor, env)`` work without the model or planner.
+
+    :param observation_space: a flat ``Box``
+    :param action_space: a bounded ``Box``
+    :param lr_schedule: unused (SB3 signature); the rate is ``learning_rate``
+    :param net_arch: hidden widths (default ``[256, 256]``)
+    :param activation: ``"relu"``, ``"silu"``, ``"tanh"`` or ``"elu"``
+    :param learning_rate: Adam rate of :meth:`fit`
+    :param log_std_bounds: clamp of the state-dependent log standard deviation
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        lr_schedule: Callable[[float], float] | None = None,
+        net_arch: list[int] | None = None,
+        activation: str = "relu",
+        learning_rate: float = 1e-3,
+        log_std_bounds: tuple[float, float] = (-5.0, 1.0),
+    ) -> None:
+        super().__init__(observation_space, action_space)
+        assert isinstance(observation_space, spaces.Box) and isinstance(action_space, spaces.Box)
+        activations = {"relu": th.nn.ReLU, "silu": th.nn.SiLU, "tanh": th.nn.Tanh, "elu": th.nn.ELU}
+        if activation not in activations:
+            raise ValueError(f"Unknown activation {activation!r}; choose one of {sorted(activations)}")
+        self.net_arch = list(net_arch) if net_arch is not None else [256, 256]
+        self.activation = activation
+        self.learning_rate = learning_rate
+        self.log_std_bounds = tuple(log_std_bounds)
+        obs_dim = int(np.prod(observation_space.shape))
+        self.action_dim = int(np.prod(action_space.shape))
+        layers: list[th.nn.Module] = []
+        width = obs_dim
+        for hidden in self.net_arch:
+            layers += [th.nn.Linear(width, hidden), activations[activation]()]
+            width = hidden
+        self.body = th.nn.Sequential(*layers)
+        self.head = th.nn.Linear(width, 2 * self.action_dim)
+        self.register_buffer("obs_mean", th.zeros(obs_dim))
+        self.register_buffer("obs_std", th.ones(obs_dim))
+        self.register_buffer("action_low", th.as_tensor(action_space.low, dtype=th.float32))
+        self.register_buffer("action_high", th.as_tensor(action_space.high, dtype=th.float32))
+        self.optimizer = th.optim.Adam(self.parameters(), lr=learning_rate)
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data: dict[str, Any] = dict(observation_space=self.observation_space, action_space=self.action_space)
+        data.update(
+            net_arch=self.net_arch,
+            activation=self.activation,
+            learning_rate=self.learning_rate,
+            log_std_bounds=self.log_std_bounds,
+        )
+        return data
+
+    def distribution(self, obs: th.Tensor) -> th.distributions.Normal:
+        """Gaussian over actions scaled to ``[-1, 1]``."""
+        hidden = self.body((obs - self.obs_mean) / self.obs_std)
+        raw_mean, log_std = self.head(hidden).split(self.action_dim, dim=-1)
+        log_std = log_std.clamp(*self.log_std_bounds)
+        return th.distributions.Normal(th.tanh(raw_mean), log_std.exp())
+
+    def _to_unit(self, action: th.Tensor) -> th.Tensor:
+        return 2.0 * (action - self.action_low) / (self.action_high - self.action_low) - 1.0
+
+    def _from_unit(self, unit: th.Tensor) -> th.Tensor:
+        return self.action_low + (unit.clamp(-1.0, 1.0) + 1.0) * (self.action_high - self.action_low) / 2.0
+
+    def log_prob(self, obs: th.Tensor, action: th.Tensor) -> th.Tensor:
+        """``log p(u | x)`` of env-scale actions, summed over action dims, shape ``(N,)``."""
+        return self.distribution(obs).log_prob(self._to_unit(action)).sum(dim=-1)
+
+    def forward(self, obs: th.Tensor, deterministic: bool = True) -> th.Tensor:
+        dist = self.distribution(obs)
+        return self._from_unit(dist.mean if deterministic else dist.sample())
+
+    def _predict(self, observation: th.Tensor, deterministic: bool = False) -> th.Tensor:  # type: ignore[override]
+        return self(observation.float().reshape(observation.shape[0], -1), deterministic)
+
+    def fit(self, states: np.ndarray, labels: np.ndarray, epochs: int = 20, batch_size: int = 256) -> float:
+        """Maximum likelihood of the planner's actions (Eq. 7): minimise their mean NLL; returns the last epoch's.
+
+        :param states: ``(N, obs_dim)`` states of ``D'``
+        :param labels: ``(N, act_dim)`` planner actions at those states
+        """
+        if len(states) != len(labels) or len(states) == 0:
+            raise ValueError(f"fit() needs as many labels as states, and some: got {len(states)} and {len(labels)}")
+        obs = th.as_tensor(states, dtype=th.float32, device=self.device)
+        act = th.as_tensor(labels, dtype=th.float32, device=self.device)
+        std = obs.std(dim=0) if len(obs) > 1 else th.ones_like(obs[0])
+        self.obs_mean.copy_(obs.mean(dim=0))
+        self.obs_std.copy_(th.where(std < 1e-6, th.ones_like(std), std))
+        self.set_training_mode(True)
+        epoch_nll = float("nan")
+        for _ in range(epochs):
+            order = th.randperm(len(obs), device=self.device)
+            total = 0.0
+            for start in range(0, len(obs), batch_size):
+                rows = order[start : start + batch_size]
+                loss = -self.log_prob(obs[rows], act[rows]).mean()
+                self.optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                self.optimizer.step()
+                total += float(loss.detach()) * len(rows)
+            epoch_nll = total / len(obs)
+        self.set_training_mode(False)
+        return epoch_nll

@@ -27,7 +27,7 @@ from stable_baselines3.common.utils import safe_mean
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_psmpc.buffers import TransitionBuffer
-from sb3_psmpc.policies import MPCPolicy, PlanState
+from sb3_psmpc.policies import ActorPolicy, MPCPolicy, PlanState
 from sb3_psmpc.rewards import get_reward_spec
 
 __all__ = ["PSMPC", "MPC"]
@@ -88,7 +88,18 @@ class PSMPC(BaseAlgorithm):
     :param termination_fn: batched torch ``(obs, action, next_obs) -> (N,) bool``; defaults to the env id's
     :param learn_reward: make the ensemble predict the reward; ``None``: only when no reward function is known
     :param planning_dtype: ``"float32"`` or ``"bfloat16"`` for the planner's matmuls
-    :param policy_kwargs: extra arguments of the policy (``net_arch``, ``activation``, ``optimizer_kwargs``, ...)
+    :param distill: guided policy optimization (Sec. IV-C): also train an :class:`ActorPolicy` on planner labels,
+        alternating MPC episodes with actor episodes whose transitions feed the model too
+    :param actor_episodes_per_iter: actor episodes after each MPC episode (Algorithm 2, lines 9-12)
+    :param actor_epochs: epochs of each actor fit
+    :param actor_batch_size: minibatch size of the actor fit
+    :param actor_learning_rate: Adam rate of the actor
+    :param label_states_per_iter: states of D' labelled by the planner per iteration (``relabel`` != ``"executed"``)
+    :param relabel: label of a state: ``"ensemble-mean"`` (the paper's ``1/M sum_j P_j(x)``: M plans per state),
+        ``"member"`` (one random member's plan: 1/M of that cost), or ``"executed"`` (the action the planner took
+        there: free, but only at states the planner visited)
+    :param policy_kwargs: extra arguments of the policy (``net_arch``, ``activation``, ``optimizer_kwargs``,
+        ``actor_net_arch``, ...)
     :param stats_window_size: episodes averaged for the rollout logs
     :param tensorboard_log: TensorBoard log folder
     :param verbose: 0 silent, 1 training logs, 2 debug
@@ -129,6 +140,13 @@ class PSMPC(BaseAlgorithm):
         termination_fn: Any = None,
         learn_reward: bool | None = None,
         planning_dtype: str = "float32",
+        distill: bool = False,
+        actor_episodes_per_iter: int = 1,
+        actor_epochs: int = 20,
+        actor_batch_size: int = 256,
+        actor_learning_rate: float = 1e-3,
+        label_states_per_iter: int = 100,
+        relabel: str = "ensemble-mean",
         policy_kwargs: dict[str, Any] | None = None,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
@@ -178,6 +196,18 @@ class PSMPC(BaseAlgorithm):
         self.termination_fn = termination_fn
         self.learn_reward = learn_reward
         self.planning_dtype = planning_dtype
+        if relabel not in ("ensemble-mean", "member", "executed"):
+            raise ValueError(f"relabel must be 'ensemble-mean', 'member' or 'executed', got {relabel!r}")
+        self.distill = distill
+        self.actor_episodes_per_iter = actor_episodes_per_iter
+        self.actor_epochs = actor_epochs
+        self.actor_batch_size = actor_batch_size
+        self.actor_learning_rate = actor_learning_rate
+        self.label_states_per_iter = label_states_per_iter
+        self.relabel = relabel
+        self._act_with = "planner"
+        self._distill_states: list[np.ndarray] = []
+        self._distill_labels: list[np.ndarray] = []
         self.env_id = _env_id(env)
         self._n_updates = 0
         self._episodes_since_fit = 0
@@ -253,7 +283,13 @@ class PSMPC(BaseAlgorithm):
             model_learning_rate=self.lr_schedule(1.0),
             weight_decay=self.weight_decay,
         )
-        policy_kwargs.update(self.policy_kwargs)
+        user_kwargs = dict(self.policy_kwargs)
+        actor_net_arch = user_kwargs.pop("actor_net_arch", None)
+        if self.distill:
+            policy_kwargs["actor_kwargs"] = dict(learning_rate=self.actor_learning_rate, net_arch=actor_net_arch)
+        policy_kwargs.update(user_kwargs)
+        n_envs = self.n_envs
+        self._actor_episodes_left = np.zeros(n_envs, dtype=np.int64)
         self.policy = self.policy_class(self.observation_space, self.action_space, self.lr_schedule, **policy_kwargs)
         self.policy = self.policy.to(self.device)
 
@@ -269,33 +305,67 @@ class PSMPC(BaseAlgorithm):
     ) -> SelfPSMPC:
         """Algorithm 2: random exploration, fit the ensemble, then episodes of MPC with a sampled member.
 
-        ``log_interval`` counts episodes; a callback whose ``on_step`` returns False stops training.
+        With ``distill=True`` each MPC episode is followed by ``actor_episodes_per_iter`` episodes of the actor,
+        and every refit of the model is followed by one of the actor. ``log_interval`` counts episodes; a
+        callback whose ``on_step`` returns False stops training.
         """
         total_timesteps, callback = self._setup_learn(
             total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
         )
         callback.on_training_start(locals(), globals())
         assert self.env is not None
+        if self._plan_state is None or len(self._plan_state[0]) != self.env.num_envs:
+            self._plan_state = self.policy.initial_state(self.env.num_envs)
+        if len(self._actor_episodes_left) != self.env.num_envs:
+            self._actor_episodes_left = np.zeros(self.env.num_envs, dtype=np.int64)
         self._check_finite(self._current_obs(), "the env reset")
         callback.on_rollout_start()
         while self.num_timesteps < total_timesteps:
             if self.num_timesteps < self.learning_starts:
                 actions = np.stack([self.action_space.sample() for _ in range(self.env.num_envs)])  # line 1: random
             else:
-                if not bool(self.policy.ensemble.fitted) or self._episodes_since_fit >= self.train_freq:
+                if not bool(self.policy.ensemble.fitted) or self._episodes_since_fit >= self._episodes_per_iteration:
                     callback.on_rollout_end()
                     self.train()  # lines 2 and 13: fit the M networks on D' (Eq. 5)
+                    if self.distill:
+                        self.train_actor()  # line 14: fit pi to planner labels on states of D' (Eq. 7)
                     callback.on_rollout_start()
-                # lines 4-6: each env plans with its member j, drawn when its episode starts (PSMPC), or with
-                # the whole ensemble (plain MPC).
-                actions, self._plan_state = self.policy.plan(
-                    self._current_obs(), self._plan_state, self._last_episode_starts, thompson=self.exploration == "thompson"
-                )
-            if not self._step_env(actions, callback, log_interval):  # line 7: act, augment D'
+                actions = self._collect_actions()  # lines 4-6 (planner, member j) and 9-10 (actor samples)
+            if not self._step_env(actions, callback, log_interval):  # lines 7 and 11: act, augment D'
                 break
         callback.on_rollout_end()
         callback.on_training_end()
         return self
+
+    @property
+    def _episodes_per_iteration(self) -> int:
+        return self.train_freq * (1 + (self.actor_episodes_per_iter if self.distill else 0))
+
+    def _collect_actions(self) -> np.ndarray:
+        """Planner actions for envs in an MPC episode, actor samples for envs in an actor episode.
+
+        Each env plans with its member j, drawn when its episode starts (PSMPC), or with the whole ensemble
+        (plain MPC); all planning envs share one batched planner call.
+        """
+        obs = self._current_obs()
+        planning = self._actor_episodes_left == 0
+        actions = np.zeros((len(obs), *self.action_space.shape), dtype=np.float32)
+        if planning.any():
+            assert self._plan_state is not None
+            sub_state = tuple(part[planning] for part in self._plan_state)
+            planned, new_state = self.policy.plan(
+                obs[planning], sub_state, self._last_episode_starts[planning], thompson=self.exploration == "thompson"
+            )
+            for part, new_part in zip(self._plan_state, new_state):
+                part[planning] = new_part
+            actions[planning] = planned
+            if self.distill and self.relabel == "executed":
+                self._distill_states.append(obs[planning])
+                self._distill_labels.append(planned)
+        if (~planning).any():
+            assert self.policy.actor is not None
+            actions[~planning], _ = self.policy.actor.predict(obs[~planning], deterministic=False)
+        return actions
 
     def _current_obs(self) -> np.ndarray:
         """The raw (not VecNormalize-d) last observation, as the model and planner see states."""
@@ -340,6 +410,12 @@ class PSMPC(BaseAlgorithm):
         if self._vec_normalize_env is not None:
             self._last_original_obs = new_obs_raw
         self._last_episode_starts = dones
+        if self.distill:
+            # Alternate per env: one MPC episode, then actor_episodes_per_iter actor episodes (Algorithm 2).
+            for i in np.flatnonzero(dones):
+                if self.num_timesteps >= self.learning_starts:
+                    left = self._actor_episodes_left[i]
+                    self._actor_episodes_left[i] = self.actor_episodes_per_iter if left == 0 else left - 1
         n_done = int(np.sum(dones))
         if n_done:
             self._episode_num += n_done
@@ -380,6 +456,68 @@ class PSMPC(BaseAlgorithm):
         self.logger.record("train/n_transitions", report.n_train + report.n_holdout)
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
 
+    def train_actor(self) -> None:
+        """Label states of D' with the planner and fit the actor by maximum likelihood (Eq. 7).
+
+        ``relabel="ensemble-mean"``/``"member"``: ``label_states_per_iter`` states drawn from the buffer (which
+        holds the states of MPC and actor episodes, DAgger-style) are labelled by the current planner and added
+        to the aggregated data set. ``"executed"``: the planner's executed actions at the states it visited.
+        """
+        assert self.policy.actor is not None
+        if self.relabel == "executed":
+            if not self._distill_states:
+                return
+        else:
+            rng = np.random.default_rng(np.random.randint(2**31 - 1))
+            states = self.replay_buffer.sample_states(self.label_states_per_iter, rng)
+            began = time.perf_counter()
+            labels = self.policy.label_states(states, self.relabel)
+            self.logger.record("time/label_time_per_state", (time.perf_counter() - began) / len(states))
+            self._distill_states.append(states)
+            self._distill_labels.append(labels)
+        dataset_states = np.concatenate(self._distill_states)
+        dataset_labels = np.concatenate(self._distill_labels)
+        nll = self.policy.actor.fit(dataset_states, dataset_labels, self.actor_epochs, self.actor_batch_size)
+        self.logger.record("train/actor_nll", nll)
+        self.logger.record("train/actor_dataset_size", len(dataset_states))
+
+    @property
+    def actor(self) -> ActorPolicy | None:
+        """The distilled :class:`~sb3_psmpc.policies.ActorPolicy` (``None`` when ``distill=False``)."""
+        return self.policy.actor
+
+    @property
+    def act_with(self) -> str:
+        """What ``predict`` acts with: ``"planner"`` (MPC) or ``"actor"`` (the distilled policy); saved with the model."""
+        return self._act_with
+
+    @act_with.setter
+    def act_with(self, value: str) -> None:
+        if value not in ("planner", "actor"):
+            raise ValueError(f"act_with must be 'planner' or 'actor', got {value!r}")
+        if value == "actor" and getattr(self, "policy", None) is not None and self.policy.actor is None:
+            raise ValueError("act_with='actor' needs a distilled actor: construct the model with distill=True")
+        self._act_with = value
+
+    def predict(
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        """Act with the planner or the distilled actor, as :attr:`act_with` says (same signature as SB3)."""
+        if self._act_with == "actor":
+            assert self.policy.actor is not None
+            return self.policy.actor.predict(observation, state, episode_start, deterministic)
+        return self.policy.predict(observation, state, episode_start, deterministic)
+
+    def export_actor(self, path: str | pathlib.Path) -> None:
+        """Write the distilled actor alone as an SB3 policy file (``ActorPolicy.load(path)`` reads it)."""
+        if self.policy.actor is None:
+            raise ValueError("No actor to export: this model was built with distill=False")
+        self.policy.actor.save(str(path))
+
     def _dump_logs(self) -> None:
         time_elapsed = max((time.time_ns() - self.start_time) / 1e9, sys.float_info.epsilon)
         fps = int((self.num_timesteps - self._num_timesteps_at_start) / time_elapsed)
@@ -398,11 +536,14 @@ class PSMPC(BaseAlgorithm):
 
     # ------------------------------------------------------------------ save / load
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "replay_buffer", "_plan_state"]
+        return [*super()._excluded_save_params(), "replay_buffer", "_plan_state", "_distill_states", "_distill_labels"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
-        # The policy's state dict holds every weight: ensemble members, logvar bounds, input normaliser.
-        return ["policy", "policy.model_optimizer"], []
+        # The policy's state dict holds every weight: ensemble members, logvar bounds, input normaliser, actor.
+        names = ["policy", "policy.model_optimizer"]
+        if self.policy.actor is not None:
+            names.append("policy.actor.optimizer")
+        return names, []
 
     def save_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
         """Pickle the transition buffer (used by ``CheckpointCallback(save_replay_buffer=True)``)."""

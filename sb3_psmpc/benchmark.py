@@ -1,0 +1,525 @@
+"""Speed benchmarks of the planner and of model training (issue #4).
+
+    python -m sb3_psmpc.benchmark planner [--configs pets-halfcheetah ...] [--dtype float32|bfloat16]
+                                          [--threads N] [--n-envs 1 4 16] [--json out.json]
+    python -m sb3_psmpc.benchmark refit [--threads N] [--json out.json]
+
+``planner`` times :meth:`Planner.plan` (median per action), the model evaluations per second it achieves
+(:attr:`TrajectoryEvaluator.model_evaluations`: rows x horizon per call), the peak memory of planning, and a
+*roofline*: the same batched ensemble MLP forward alone (one ``torch.baddbmm`` per layer plus the activation,
+on the very row shapes the planner's model calls used, under ``torch.inference_mode``). The planner and the
+roofline are timed interleaved, repetition by repetition, so that a machine shared with other jobs slows both
+alike and their ratio stays meaningful.
+
+``refit`` times one refit of the batched ensemble against five single-member ensembles trained one after the
+other on the same data, with the same epochs and batch size.
+
+The ensembles are randomly initialised, with a normaliser that looks fitted (non-trivial means and scales),
+so the numbers measure speed, not control quality.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import resource
+import statistics
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch as th
+import torch.nn.functional as F
+
+from sb3_psmpc.dynamics import PlanningWeights, ProbabilisticEnsemble
+from sb3_psmpc.hyperparams import load_hyperparams
+from sb3_psmpc.planning import CEMOptimizer, Planner, TrajectoryEvaluator
+from sb3_psmpc.rewards import half_cheetah_reward
+
+__all__ = ["PlannerConfig", "PLANNER_CONFIGS", "make_ensemble", "bench_planner", "bench_refit", "main"]
+
+_DTYPES = {"float32": th.float32, "bfloat16": th.bfloat16}
+_ACT_INPLACE: dict[str, Callable[[th.Tensor], th.Tensor]] = {
+    "silu": lambda x: F.silu(x, inplace=True),
+    "relu": lambda x: F.relu(x, inplace=True),
+    "tanh": lambda x: x.tanh_(),
+    "elu": lambda x: F.elu(x, inplace=True),
+}
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """One planner size to time; ``thompson`` sends all particles of an env through one member."""
+
+    name: str
+    obs_dim: int = 17
+    act_dim: int = 6
+    ensemble_size: int = 5
+    hidden_sizes: tuple[int, ...] = (200, 200, 200, 200)
+    activation: str = "silu"
+    population_size: int = 500
+    num_elites: int = 50
+    iterations: int = 5
+    horizon: int = 30
+    num_particles: int = 20
+    propagation: str = "tsinf"
+    thompson: bool = False
+
+
+def _yaml_config(env_id: str, name: str, thompson: bool) -> PlannerConfig:
+    hp = load_hyperparams(env_id)
+    net_arch = tuple(hp.get("policy_kwargs", {}).get("net_arch", (200, 200, 200, 200)))
+    return PlannerConfig(
+        name=name,
+        ensemble_size=int(hp.get("ensemble_size", 5)),
+        hidden_sizes=net_arch,
+        population_size=int(hp.get("population_size", 500)),
+        num_elites=int(hp.get("num_elites", 50)),
+        iterations=int(hp.get("cem_iterations", 5)),
+        horizon=int(hp.get("horizon", 30)),
+        num_particles=int(hp.get("num_particles", 20)),
+        propagation=str(hp.get("propagation", "tsinf")),
+        thompson=thompson,
+    )
+
+
+def planner_configs() -> dict[str, PlannerConfig]:
+    """The named configs: PETS' HalfCheetah planner, its Thompson variant, the fast YAML config, and a tiny one."""
+    configs = [
+        PlannerConfig("pets-halfcheetah"),
+        PlannerConfig("pets-halfcheetah-thompson", thompson=True),
+        _yaml_config("HalfCheetah-v5", "yaml-halfcheetah", thompson=False),
+        _yaml_config("HalfCheetah-v5", "yaml-halfcheetah-thompson", thompson=True),
+        # For tests and smoke runs: seconds, not minutes.
+        PlannerConfig(
+            "tiny",
+            ensemble_size=2,
+            hidden_sizes=(16, 16),
+            population_size=16,
+            num_elites=4,
+            iterations=2,
+            horizon=4,
+            num_particles=4,
+        ),
+    ]
+    return {c.name: c for c in configs}
+
+
+PLANNER_CONFIGS = planner_configs()
+DEFAULT_CONFIGS = ["pets-halfcheetah", "pets-halfcheetah-thompson", "yaml-halfcheetah"]
+
+
+def make_ensemble(cfg: PlannerConfig, seed: int = 0) -> ProbabilisticEnsemble:
+    """A randomly initialised ensemble whose normaliser looks fitted: per-input means and scales of 0.1 to 3.
+
+    :param cfg: sizes of the ensemble
+    :param seed: seeds the weights and the normaliser
+    """
+    th.manual_seed(seed)
+    ens = ProbabilisticEnsemble(
+        cfg.obs_dim, cfg.act_dim, ensemble_size=cfg.ensemble_size, hidden_sizes=cfg.hidden_sizes, activation=cfg.activation
+    )
+    gen = th.Generator().manual_seed(seed + 1)
+    in_dim = cfg.obs_dim + cfg.act_dim
+    with th.no_grad():
+        ens.input_mean.copy_(0.5 * th.randn(1, in_dim, generator=gen))
+        ens.input_std.copy_(th.exp(th.empty(1, in_dim).uniform_(math.log(0.1), math.log(3.0), generator=gen)))
+        # Actions in [-1, 1] have a std near 0.58 once a buffer is full of uniform exploration.
+        ens.input_mean[:, cfg.obs_dim :] = 0.0
+        ens.input_std[:, cfg.obs_dim :] = 0.58
+        ens.fitted.fill_(True)
+    ens.eval()
+    return ens
+
+
+# ------------------------------------------------------------------------------------------- memory
+def _read_status(key: str) -> int | None:
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith(key + ":"):
+                    return int(line.split()[1])  # kB
+    except OSError:
+        return None
+    return None
+
+
+class PeakMemory:
+    """Peak resident memory of a block above the resident memory at its start, in MiB.
+
+    On Linux the kernel's high-water mark (``VmHWM``) is reset through ``/proc/self/clear_refs`` first, so each
+    block gets its own peak; elsewhere it falls back to the ``ru_maxrss`` delta, which reads 0 for a block whose
+    peak stays under an earlier one. ``method`` says which was used. tracemalloc is not used: it sees only
+    Python's allocator, not the tensors torch allocates.
+    """
+
+    def __enter__(self) -> PeakMemory:
+        self.method = "ru_maxrss delta"
+        try:
+            with open("/proc/self/clear_refs", "w") as f:
+                f.write("5")
+            rss = _read_status("VmRSS")
+            if rss is not None:
+                self.method = "VmHWM after clear_refs, minus VmRSS at start"
+                self._start = rss
+        except OSError:
+            pass
+        if self.method == "ru_maxrss delta":
+            self._start = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        self.peak_mib = float("nan")
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.method == "ru_maxrss delta":
+            end = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        else:
+            end = _read_status("VmHWM") or 0
+        self.peak_mib = max(end - self._start, 0) / 1024.0
+
+
+# ------------------------------------------------------------------------------------------- roofline
+def _record_model_calls(ens: ProbabilisticEnsemble, fn: Callable[[], object]) -> list[tuple[int, ...]]:
+    """Input shapes of every ``rollout_step`` the planner makes during ``fn()`` (instance attribute patch)."""
+    shapes: list[tuple[int, ...]] = []
+    original = ens.rollout_step
+
+    def recording(pw: PlanningWeights, raw_inputs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        shapes.append(tuple(raw_inputs.shape))
+        return original(pw, raw_inputs)
+
+    ens.rollout_step = recording  # type: ignore[method-assign]
+    try:
+        fn()
+    finally:
+        del ens.rollout_step
+    return shapes
+
+
+class Roofline:
+    """The planner's model calls alone: one ``baddbmm`` per layer into a preallocated buffer, activation in place.
+
+    Inputs are prepared once, so what is timed is only what any rollout must compute: the MLP forward.
+
+    :param ens: the ensemble whose weights are used (``G`` groups picked from it, cycling over members)
+    :param shapes: ``(G, R, in)`` of each model call of one planning call
+    :param dtype: compute dtype of the matmuls
+    """
+
+    def __init__(self, ens: ProbabilisticEnsemble, shapes: list[tuple[int, ...]], dtype: th.dtype) -> None:
+        self.act = _ACT_INPLACE[ens.activation]
+        self.calls: list[tuple[th.Tensor, list[tuple[th.Tensor, th.Tensor, th.Tensor]]]] = []
+        cache: dict[tuple[int, ...], tuple[th.Tensor, list[tuple[th.Tensor, th.Tensor, th.Tensor]]]] = {}
+        for shape in shapes:
+            if shape not in cache:
+                groups = shape[0]
+                pw = ens.planning_weights(th.arange(groups) % ens.ensemble_size, dtype)
+                x = th.randn(*shape).to(dtype)
+                layers = [(w, b, th.empty(groups, shape[1], w.shape[-1], dtype=dtype)) for w, b in zip(pw.weights, pw.biases)]
+                cache[shape] = (x, layers)
+            self.calls.append(cache[shape])
+        self.rows = sum(s[0] * s[1] for s in shapes)
+
+    @th.inference_mode()
+    def run(self) -> None:
+        for x, layers in self.calls:
+            hidden = x
+            for i, (w, b, out) in enumerate(layers):
+                th.baddbmm(b, hidden, w, out=out)
+                hidden = out if i == len(layers) - 1 else self.act(out)
+
+
+# ------------------------------------------------------------------------------------------- planner
+def _time(fn: Callable[[], object]) -> float:
+    start = time.perf_counter()
+    fn()
+    return time.perf_counter() - start
+
+
+def build_planner(
+    cfg: PlannerConfig, ens: ProbabilisticEnsemble, dtype: th.dtype, propagation: str | None = None
+) -> Planner:
+    """The planner of ``cfg`` over ``ens`` with HalfCheetah's reward and bounds ``[-1, 1]``."""
+    evaluator = TrajectoryEvaluator(
+        ens, half_cheetah_reward, None, cfg.num_particles, propagation or cfg.propagation, dtype=dtype
+    )
+    optimizer = CEMOptimizer(cfg.population_size, cfg.num_elites, cfg.iterations)
+    return Planner(evaluator, optimizer, -th.ones(cfg.act_dim), th.ones(cfg.act_dim), cfg.horizon)
+
+
+def return_accuracy(cfg: PlannerConfig, ens: ProbabilisticEnsemble, dtype: th.dtype, seed: int = 0) -> dict[str, float]:
+    """Predicted returns of the same candidates (and the same noise) in ``dtype`` against float32.
+
+    :return: ``rel_error`` = ||r - r32|| / ||r32||, ``error_over_spread`` = RMS error over the std of the fp32
+        returns across candidates (what CEM ranks on), ``elite_overlap`` = shared fraction of the top-K sets
+    """
+    gen = th.Generator().manual_seed(seed)
+    obs = th.randn(1, cfg.obs_dim, generator=gen) * ens.input_std[:, : cfg.obs_dim] + ens.input_mean[:, : cfg.obs_dim]
+    cand = th.rand(1, cfg.population_size, cfg.horizon, cfg.act_dim, generator=gen) * 2 - 1
+    members = th.tensor([0]) if cfg.thompson else None
+    results = {}
+    for dt in (th.float32, dtype):
+        ev = TrajectoryEvaluator(ens, half_cheetah_reward, None, cfg.num_particles, cfg.propagation, dtype=dt)
+        with th.inference_mode():
+            results[dt] = ev.evaluate(obs, cand, members, th.Generator().manual_seed(seed + 7))[0]
+    ref, got = results[th.float32], results[dtype]
+    k = cfg.num_elites
+    top_ref = set(ref.topk(k).indices.tolist())
+    top_got = set(got.topk(k).indices.tolist())
+    return {
+        "rel_error": float((got - ref).norm() / ref.norm().clamp_min(1e-12)),
+        "error_over_spread": float((got - ref).pow(2).mean().sqrt() / ref.std().clamp_min(1e-12)),
+        "elite_overlap": len(top_ref & top_got) / k,
+    }
+
+
+def bench_planner(
+    cfg: PlannerConfig, dtype: th.dtype = th.float32, n_envs: int = 1, repeats: int = 5, warmup: int = 2, seed: int = 0
+) -> dict[str, Any]:
+    """Time ``Planner.plan`` and the roofline of its model calls, interleaved.
+
+    :param cfg: planner size
+    :param dtype: compute dtype of the rollout matmuls (the roofline is timed in float32 and, if different, in it)
+    :param n_envs: envs planned at once (observations ``(E, obs_dim)``; Thompson: one member per env)
+    :param repeats: timed planning calls (the median is reported)
+    :param warmup: untimed planning calls first
+    :return: one JSON-able row
+    """
+    ens = make_ensemble(cfg, seed)
+    planner = build_planner(cfg, ens, dtype)
+    gen = th.Generator().manual_seed(seed)
+    obs = th.randn(n_envs, cfg.obs_dim, generator=gen) * ens.input_std[:, : cfg.obs_dim] + ens.input_mean[:, : cfg.obs_dim]
+    members = th.arange(n_envs) % cfg.ensemble_size if cfg.thompson else None
+    mean = planner.initial_mean(n_envs)
+
+    def plan() -> None:
+        planner.plan(obs, mean, None, members, gen)
+
+    shapes = _record_model_calls(ens, plan)
+    for _ in range(max(warmup - 1, 0)):
+        plan()
+    roofs = {"float32": Roofline(ens, shapes, th.float32)}
+    if dtype != th.float32:
+        roofs[str(dtype).removeprefix("torch.")] = Roofline(ens, shapes, dtype)
+    for roof in roofs.values():
+        roof.run()  # warm-up: first-touch of buffers, oneDNN primitive creation
+
+    plan_times: list[float] = []
+    roof_times: dict[str, list[float]] = {k: [] for k in roofs}
+    evals: list[int] = []
+    peak = float("nan")
+    method = ""
+    for rep in range(repeats):
+        before = planner.evaluator.model_evaluations
+        if rep == 0:
+            with PeakMemory() as mem:
+                plan_times.append(_time(plan))
+            peak, method = mem.peak_mib, mem.method
+        else:
+            plan_times.append(_time(plan))
+        evals.append(planner.evaluator.model_evaluations - before)
+        for key, roof in roofs.items():
+            roof_times[key].append(_time(roof.run))
+
+    t_plan = statistics.median(plan_times)
+    evals_per_call = statistics.median(evals)
+    row: dict[str, Any] = {
+        "config": cfg.name,
+        "dtype": str(dtype).removeprefix("torch."),
+        "n_envs": n_envs,
+        "threads": th.get_num_threads(),
+        "plan_s": t_plan,
+        "plan_s_per_env": t_plan / n_envs,
+        "plan_s_all": plan_times,
+        "model_calls_per_plan": len(shapes),
+        "rows_per_call": sorted({s[0] * s[1] for s in shapes}),
+        "call_shape": list(shapes[0]),
+        "evals_per_plan": evals_per_call,
+        "evals_per_s": evals_per_call / t_plan,
+        "peak_mem_mib": peak,
+        "peak_mem_method": method,
+    }
+    for key, times in roof_times.items():
+        t_roof = statistics.median(times)
+        row[f"roofline_{key}_s"] = t_roof
+        row[f"roofline_{key}_evals_per_s"] = roofs[key].rows / t_roof
+        # Same rows in both, so the throughput ratio is the time ratio.
+        row[f"fraction_of_{key}_roofline"] = t_roof / t_plan
+    if dtype != th.float32:
+        row.update({f"accuracy_{k}": v for k, v in return_accuracy(cfg, ens, dtype, seed).items()})
+    return row
+
+
+# ------------------------------------------------------------------------------------------- refit
+def bench_refit(
+    n_transitions: int = 10_000,
+    epochs: int | None = None,
+    batch_size: int | None = None,
+    ensemble_size: int = 5,
+    hidden_sizes: tuple[int, ...] = (200, 200, 200, 200),
+    obs_dim: int = 17,
+    act_dim: int = 6,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """One batched refit of ``ensemble_size`` members against as many single-member ensembles, one after another.
+
+    Epochs and batch size default to the HalfCheetah-v5 YAML's ``model_epochs`` and ``batch_size``; patience is
+    set above the epochs so that every epoch runs in both.
+    """
+    hp = load_hyperparams("HalfCheetah-v5")
+    epochs = int(hp.get("model_epochs", 20)) if epochs is None else epochs
+    batch_size = int(hp.get("batch_size", 256)) if batch_size is None else batch_size
+    rng = np.random.default_rng(seed)
+    obs = rng.normal(size=(n_transitions, obs_dim)).astype(np.float32) * rng.uniform(0.1, 3.0, size=obs_dim).astype(np.float32)
+    actions = rng.uniform(-1, 1, size=(n_transitions, act_dim)).astype(np.float32)
+    # Random-ish but learnable dynamics: a fixed random linear map plus a nonlinearity and noise.
+    a = rng.normal(scale=0.1, size=(obs_dim + act_dim, obs_dim)).astype(np.float32)
+    x = np.concatenate([obs, actions], axis=1)
+    next_obs = obs + np.tanh(x @ a) + 0.01 * rng.normal(size=(n_transitions, obs_dim)).astype(np.float32)
+    fit_kwargs = dict(epochs=epochs, batch_size=batch_size, patience=epochs + 1)
+
+    th.manual_seed(seed)
+    batched = ProbabilisticEnsemble(obs_dim, act_dim, ensemble_size=ensemble_size, hidden_sizes=hidden_sizes)
+    start = time.perf_counter()
+    report = batched.fit(obs, actions, next_obs, rng=np.random.default_rng(seed), **fit_kwargs)  # type: ignore[arg-type]
+    t_batched = time.perf_counter() - start
+
+    start = time.perf_counter()
+    loop_epochs = []
+    for m in range(ensemble_size):
+        th.manual_seed(seed + 1 + m)
+        single = ProbabilisticEnsemble(obs_dim, act_dim, ensemble_size=1, hidden_sizes=hidden_sizes)
+        r = single.fit(obs, actions, next_obs, rng=np.random.default_rng(seed + 1 + m), **fit_kwargs)  # type: ignore[arg-type]
+        loop_epochs.append(r.epochs)
+    t_loop = time.perf_counter() - start
+    return {
+        "n_transitions": n_transitions,
+        "ensemble_size": ensemble_size,
+        "hidden_sizes": list(hidden_sizes),
+        "epochs": epochs,
+        "epochs_run_batched": report.epochs,
+        "epochs_run_loop": loop_epochs,
+        "batch_size": batch_size,
+        "threads": th.get_num_threads(),
+        "batched_s": t_batched,
+        "loop_s": t_loop,
+        "speedup": t_loop / t_batched,
+        "batched_holdout_mse": report.holdout_mse,
+    }
+
+
+# ------------------------------------------------------------------------------------------- CLI
+def _fmt_planner(rows: list[dict[str, Any]]) -> str:
+    has_low = any("roofline_bfloat16_s" in r for r in rows)
+    head = ["config", "dtype", "E", "s/action", "s/action/env", "M evals/s", "roofline fp32 M evals/s", "% of fp32 roofline"]
+    if has_low:
+        head += ["% of bf16 roofline", "bf16 rel. err.", "err/spread", "elite overlap"]
+    head += ["peak MiB"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        cells = [
+            r["config"],
+            r["dtype"],
+            str(r["n_envs"]),
+            f"{r['plan_s']:.3f}",
+            f"{r['plan_s_per_env']:.3f}",
+            f"{r['evals_per_s'] / 1e6:.3f}",
+            f"{r['roofline_float32_evals_per_s'] / 1e6:.3f}",
+            f"{100 * r['fraction_of_float32_roofline']:.0f}%",
+        ]
+        if has_low:
+            if "roofline_bfloat16_s" in r:
+                cells += [
+                    f"{100 * r['fraction_of_bfloat16_roofline']:.0f}%",
+                    f"{100 * r['accuracy_rel_error']:.2f}%",
+                    f"{r['accuracy_error_over_spread']:.3f}",
+                    f"{r['accuracy_elite_overlap']:.2f}",
+                ]
+            else:
+                cells += ["", "", "", ""]
+        cells += [f"{r['peak_mem_mib']:.0f}"]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _fmt_refit(r: dict[str, Any]) -> str:
+    return "\n".join(
+        [
+            "| members | hidden | transitions | epochs | batch | batched fit s | loop of 1-member fits s | speed-up |",
+            "|---|---|---|---|---|---|---|---|",
+            f"| {r['ensemble_size']} | {'x'.join(map(str, r['hidden_sizes']))} | {r['n_transitions']} | {r['epochs']} | "
+            f"{r['batch_size']} | {r['batched_s']:.2f} | {r['loop_s']:.2f} | {r['speedup']:.2f}x |",
+        ]
+    )
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    """Command line: ``planner`` or ``refit``; prints a markdown table and optionally writes JSON.
+
+    :param argv: arguments (``sys.argv[1:]`` when ``None``)
+    :return: what was written to JSON
+    """
+    parser = argparse.ArgumentParser(prog="python -m sb3_psmpc.benchmark", description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("planner", help="planning time, evaluations/s and fraction of the roofline")
+    p.add_argument("--configs", nargs="+", default=None, choices=sorted(PLANNER_CONFIGS))
+    p.add_argument("--dtype", nargs="+", default=["float32"], choices=sorted(_DTYPES))
+    p.add_argument("--n-envs", nargs="+", type=int, default=None, help="per-env timing of the YAML config (and Thompson)")
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--warmup", type=int, default=2)
+    p.add_argument("--tiny", action="store_true", help="only the tiny config (smoke test)")
+    r = sub.add_parser("refit", help="batched ensemble fit vs a loop of single-member fits")
+    r.add_argument("--transitions", type=int, default=10_000)
+    r.add_argument("--epochs", type=int, default=None, help="default: HalfCheetah-v5 model_epochs")
+    r.add_argument("--tiny", action="store_true", help="small model and data (smoke test)")
+    for sp in (p, r):
+        sp.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
+        sp.add_argument("--json", default=None, help="write the results here")
+        sp.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    if args.threads is not None:
+        th.set_num_threads(args.threads)
+    meta = {
+        "torch": th.__version__,
+        "threads": th.get_num_threads(),
+        "cpu_capability": th.backends.cpu.get_cpu_capability(),
+        "mkldnn": th.backends.mkldnn.is_available(),
+        "argv": sys.argv if argv is None else ["python", "-m", "sb3_psmpc.benchmark", *argv],
+    }
+    out: dict[str, Any] = {"meta": meta}
+    if args.command == "planner":
+        if args.tiny:
+            configs = ["tiny"]
+        elif args.configs is not None:
+            configs = args.configs
+        elif args.n_envs is not None:
+            configs = ["yaml-halfcheetah", "yaml-halfcheetah-thompson"]
+        else:
+            configs = DEFAULT_CONFIGS
+        rows = []
+        for name in configs:
+            for dt in args.dtype:
+                for n_envs in args.n_envs or [1]:
+                    row = bench_planner(PLANNER_CONFIGS[name], _DTYPES[dt], n_envs, args.repeats, args.warmup, args.seed)
+                    rows.append(row)
+                    print(_fmt_planner([row]).splitlines()[-1], flush=True)
+        out["planner"] = rows
+        print()
+        print(_fmt_planner(rows))
+    else:
+        kwargs: dict[str, Any] = {"n_transitions": args.transitions, "epochs": args.epochs, "seed": args.seed}
+        if args.tiny:
+            kwargs.update(n_transitions=min(args.transitions, 300), epochs=args.epochs or 2, hidden_sizes=(16, 16))
+        out["refit"] = bench_refit(**kwargs)
+        print(_fmt_refit(out["refit"]))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=2)
+    return out
+
+
+if __name__ == "__main__":
+    main()

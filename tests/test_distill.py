@@ -1,0 +1,125 @@
+"""Guided policy optimization: the ActorPolicy, its training inside PSMPC, act_with, export."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from conftest import TINY
+from gymnasium import spaces
+from stable_baselines3.common.evaluation import evaluate_policy
+
+from sb3_psmpc import PSMPC
+from sb3_psmpc.policies import ActorPolicy
+
+OBS = spaces.Box(-3.0, 3.0, (3,), np.float32)
+ACT = spaces.Box(-2.0, 2.0, (2,), np.float32)
+
+
+def known_controller(x: np.ndarray) -> np.ndarray:
+    gain = np.array([[1.0, -0.5, 0.2], [0.0, 0.8, -1.0]])
+    return np.clip(x @ gain.T, -2.0, 2.0).astype(np.float32)
+
+
+def test_actor_imitates_a_known_controller() -> None:
+    th.manual_seed(0)
+    rng = np.random.default_rng(0)
+    states = rng.uniform(-2, 2, size=(3000, 3)).astype(np.float32)
+    actor = ActorPolicy(OBS, ACT, net_arch=[64, 64], learning_rate=3e-3)
+    first = actor.fit(states, known_controller(states), epochs=1, batch_size=128)
+    last = actor.fit(states, known_controller(states), epochs=40, batch_size=128)
+    assert last < first - 2.0  # the NLL falls (it is a log-density, so it goes well below zero)
+    test = rng.uniform(-2, 2, size=(500, 3)).astype(np.float32)
+    predicted, _ = actor.predict(test, deterministic=True)
+    err = np.abs(predicted - known_controller(test))
+    assert err.mean() < 0.08, err.mean()
+    assert (predicted >= -2.0).all() and (predicted <= 2.0).all()
+    sampled, _ = actor.predict(test, deterministic=False)
+    assert (sampled >= -2.0).all() and (sampled <= 2.0).all()
+
+
+def test_actor_saves_and_loads_alone(tmp_path) -> None:
+    actor = ActorPolicy(OBS, ACT, net_arch=[16])
+    states = np.random.default_rng(1).uniform(-2, 2, size=(200, 3)).astype(np.float32)
+    actor.fit(states, known_controller(states), epochs=3)
+    path = tmp_path / "actor.pt"
+    actor.save(str(path))
+    loaded = ActorPolicy.load(str(path))
+    np.testing.assert_array_equal(loaded.predict(states, deterministic=True)[0], actor.predict(states, deterministic=True)[0])
+    th.testing.assert_close(loaded.obs_std, actor.obs_std)
+
+
+@pytest.fixture(scope="module")
+def distilled():
+    model = PSMPC(
+        "MlpPolicy",
+        "Pendulum-v1",
+        seed=0,
+        distill=True,
+        actor_epochs=5,
+        label_states_per_iter=8,
+        **{**TINY, "policy_kwargs": {**TINY["policy_kwargs"], "actor_net_arch": [32, 32]}},
+    )
+    model.learn(650)
+    return model
+
+
+def test_distillation_trains_actor_inside_learn(distilled) -> None:
+    model = distilled
+    assert model.actor is not None and model.actor.net_arch == [32, 32]
+    # learning_starts=50 random steps and a fit; the rest of episode 1 (to step 200) is MPC, 200-400 the actor,
+    # then refit + distil at 400, 400-600 MPC, 600-650 the actor. Each distillation labelled 8 more states.
+    assert model._n_updates == 2
+    assert len(np.concatenate(model._distill_states)) == 8 * 2
+    assert model._actor_episodes_left.tolist() == [1]  # in an actor episode now
+    env = gym.make("Pendulum-v1")
+    model.act_with = "actor"
+    actor_return, _ = evaluate_policy(model, env, n_eval_episodes=1)
+    direct, _ = evaluate_policy(model.actor, env, n_eval_episodes=1)
+    assert np.isfinite(actor_return) and np.isfinite(direct)
+
+
+def test_act_with_survives_save_load_and_export(distilled, tmp_path) -> None:
+    model = distilled
+    model.act_with = "actor"
+    obs = np.array([0.5, 0.5, 0.1], dtype=np.float32)
+    action, _ = model.predict(obs, deterministic=True)
+    np.testing.assert_array_equal(action, model.actor.predict(obs, deterministic=True)[0])
+    model.save(tmp_path / "m.zip")
+    loaded = PSMPC.load(tmp_path / "m.zip")
+    assert loaded.act_with == "actor" and loaded.distill
+    np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], action)
+    loaded.act_with = "planner"
+    planner_action, _ = loaded.predict(obs, deterministic=True)
+    assert planner_action.shape == action.shape
+    model.export_actor(tmp_path / "actor.pt")
+    alone = ActorPolicy.load(str(tmp_path / "actor.pt"))
+    np.testing.assert_array_equal(alone.predict(obs, deterministic=True)[0], action)
+
+
+def test_distillation_off_leaves_behaviour_identical(tiny_kwargs) -> None:
+    def run(**extra) -> PSMPC:
+        model = PSMPC("MlpPolicy", "Pendulum-v1", seed=3, **tiny_kwargs, **extra)
+        model.learn(260)
+        return model
+
+    plain = run()
+    with_unused_actor_settings = run(actor_epochs=99, label_states_per_iter=7, relabel="executed")
+    for a, b in zip(plain.replay_buffer.all_transitions(), with_unused_actor_settings.replay_buffer.all_transitions()):
+        np.testing.assert_array_equal(a, b)
+    assert plain.actor is None and "policy.actor.optimizer" not in plain.get_parameters()
+    with pytest.raises(ValueError, match="distill=True"):
+        plain.act_with = "actor"
+    with pytest.raises(ValueError, match="distill=False"):
+        plain.export_actor("nowhere.pt")
+
+
+def test_label_modes(distilled) -> None:
+    states = np.random.default_rng(0).uniform(-1, 1, size=(5, 3)).astype(np.float32)
+    mean_labels = distilled.policy.label_states(states, "ensemble-mean")
+    member_labels = distilled.policy.label_states(states, "member")
+    assert mean_labels.shape == member_labels.shape == (5, 1)
+    assert (np.abs(mean_labels) <= 2.0).all()
+    with pytest.raises(ValueError, match="relabel"):
+        distilled.policy.label_states(states, "executed")
