@@ -21,6 +21,8 @@ so the numbers measure speed, not control quality.
 from __future__ import annotations
 
 import argparse
+import copy
+import ctypes
 import json
 import math
 import resource
@@ -40,7 +42,16 @@ from sb3_psmpc.hyperparams import load_hyperparams
 from sb3_psmpc.planning import CEMOptimizer, Planner, TrajectoryEvaluator
 from sb3_psmpc.rewards import half_cheetah_reward
 
-__all__ = ["PlannerConfig", "PLANNER_CONFIGS", "make_ensemble", "bench_planner", "bench_refit", "main"]
+__all__ = [
+    "PlannerConfig",
+    "PLANNER_CONFIGS",
+    "make_ensemble",
+    "with_realistic_deltas",
+    "bench_planner",
+    "plan_peak_memory",
+    "bench_refit",
+    "main",
+]
 
 _DTYPES = {"float32": th.float32, "bfloat16": th.bfloat16}
 _ACT_INPLACE: dict[str, Callable[[th.Tensor], th.Tensor]] = {
@@ -152,13 +163,21 @@ class PeakMemory:
     """Peak resident memory of a block above the resident memory at its start, in MiB.
 
     On Linux the kernel's high-water mark (``VmHWM``) is reset through ``/proc/self/clear_refs`` first, so each
-    block gets its own peak; elsewhere it falls back to the ``ru_maxrss`` delta, which reads 0 for a block whose
-    peak stays under an earlier one. ``method`` says which was used. tracemalloc is not used: it sees only
-    Python's allocator, not the tensors torch allocates.
+    block gets its own peak, and glibc's mmap threshold is pinned at 128 KiB (and the heap trimmed) so that
+    freed tensors go back to the OS instead of being reused unseen from the heap; elsewhere it falls back to the
+    ``ru_maxrss`` delta, which reads 0 for a block whose peak stays under an earlier one. ``method`` says which
+    was used. tracemalloc is not used: it sees only Python's allocator, not the tensors torch allocates.
+    Pinning the threshold changes allocation speed, so :func:`main` measures memory after all timings.
     """
 
     def __enter__(self) -> PeakMemory:
         self.method = "ru_maxrss delta"
+        try:
+            libc = ctypes.CDLL("libc.so.6")
+            libc.mallopt(-3, 128 * 1024)  # M_MMAP_THRESHOLD
+            libc.malloc_trim(0)
+        except (OSError, AttributeError):
+            pass
         try:
             with open("/proc/self/clear_refs", "w") as f:
                 f.write("5")
@@ -250,12 +269,33 @@ def build_planner(
     return Planner(evaluator, optimizer, -th.ones(cfg.act_dim), th.ones(cfg.act_dim), cfg.horizon)
 
 
+def with_realistic_deltas(ens: ProbabilisticEnsemble, scale: float = 0.3, seed: int = 0) -> ProbabilisticEnsemble:
+    """A copy of ``ens`` whose predicted state deltas have a std of ``scale`` x the observation scale.
+
+    A freshly initialised ensemble predicts deltas near 0.01, so the returns would hardly depend on the model
+    and a precision check on them would be flattering; a fitted HalfCheetah model moves the state by a good
+    fraction of its spread each step, which is what this rescaling of the head's mean columns imitates.
+    """
+    ens = copy.deepcopy(ens)
+    gen = th.Generator().manual_seed(seed)
+    with th.no_grad():
+        x = th.randn(2000, ens.in_dim, generator=gen) * ens.input_std + ens.input_mean
+        mean, _ = ens.predict(x[:, : ens.obs_dim], x[:, ens.obs_dim :])
+        factor = scale * ens.input_std[0, : ens.obs_dim] / mean[..., : ens.obs_dim].std(dim=(0, 1)).clamp_min(1e-8)
+        ens.weights[-1][..., : ens.obs_dim] *= factor
+        ens.biases[-1][..., : ens.obs_dim] *= factor
+    return ens
+
+
 def return_accuracy(cfg: PlannerConfig, ens: ProbabilisticEnsemble, dtype: th.dtype, seed: int = 0) -> dict[str, float]:
     """Predicted returns of the same candidates (and the same noise) in ``dtype`` against float32.
+
+    Run on :func:`with_realistic_deltas` of ``ens``, so that the model, not the exact reward terms, dominates.
 
     :return: ``rel_error`` = ||r - r32|| / ||r32||, ``error_over_spread`` = RMS error over the std of the fp32
         returns across candidates (what CEM ranks on), ``elite_overlap`` = shared fraction of the top-K sets
     """
+    ens = with_realistic_deltas(ens, seed=seed)
     gen = th.Generator().manual_seed(seed)
     obs = th.randn(1, cfg.obs_dim, generator=gen) * ens.input_std[:, : cfg.obs_dim] + ens.input_mean[:, : cfg.obs_dim]
     cand = th.rand(1, cfg.population_size, cfg.horizon, cfg.act_dim, generator=gen) * 2 - 1
@@ -310,16 +350,9 @@ def bench_planner(
     plan_times: list[float] = []
     roof_times: dict[str, list[float]] = {k: [] for k in roofs}
     evals: list[int] = []
-    peak = float("nan")
-    method = ""
-    for rep in range(repeats):
+    for _ in range(repeats):
         before = planner.evaluator.model_evaluations
-        if rep == 0:
-            with PeakMemory() as mem:
-                plan_times.append(_time(plan))
-            peak, method = mem.peak_mib, mem.method
-        else:
-            plan_times.append(_time(plan))
+        plan_times.append(_time(plan))
         evals.append(planner.evaluator.model_evaluations - before)
         for key, roof in roofs.items():
             roof_times[key].append(_time(roof.run))
@@ -339,8 +372,8 @@ def bench_planner(
         "call_shape": list(shapes[0]),
         "evals_per_plan": evals_per_call,
         "evals_per_s": evals_per_call / t_plan,
-        "peak_mem_mib": peak,
-        "peak_mem_method": method,
+        "peak_mem_mib": float("nan"),  # filled in by plan_peak_memory after all timings
+        "peak_mem_method": "",
     }
     for key, times in roof_times.items():
         t_roof = statistics.median(times)
@@ -351,6 +384,20 @@ def bench_planner(
     if dtype != th.float32:
         row.update({f"accuracy_{k}": v for k, v in return_accuracy(cfg, ens, dtype, seed).items()})
     return row
+
+
+def plan_peak_memory(cfg: PlannerConfig, dtype: th.dtype = th.float32, n_envs: int = 1, seed: int = 0) -> tuple[float, str]:
+    """Peak resident memory of one ``Planner.plan`` call above the memory before it (MiB), and how it was measured."""
+    ens = make_ensemble(cfg, seed)
+    planner = build_planner(cfg, ens, dtype)
+    gen = th.Generator().manual_seed(seed)
+    obs = th.randn(n_envs, cfg.obs_dim, generator=gen)
+    members = th.arange(n_envs) % cfg.ensemble_size if cfg.thompson else None
+    mean = planner.initial_mean(n_envs)
+    planner.plan(obs, mean, None, members, gen)  # one-off costs (oneDNN primitives, lazy inits) outside the peak
+    with PeakMemory() as mem:
+        planner.plan(obs, mean, None, members, gen)
+    return mem.peak_mib, mem.method
 
 
 # ------------------------------------------------------------------------------------------- refit
@@ -380,6 +427,12 @@ def bench_refit(
     x = np.concatenate([obs, actions], axis=1)
     next_obs = obs + np.tanh(x @ a) + 0.01 * rng.normal(size=(n_transitions, obs_dim)).astype(np.float32)
     fit_kwargs = dict(epochs=epochs, batch_size=batch_size, patience=epochs + 1)
+
+    # Warm-up of both paths (Adam's first step, allocator, oneDNN/MKL handles) so neither pays one-off costs.
+    for size in (ensemble_size, 1):
+        ProbabilisticEnsemble(obs_dim, act_dim, ensemble_size=size, hidden_sizes=hidden_sizes).fit(
+            obs[:600], actions[:600], next_obs[:600], epochs=1, batch_size=batch_size
+        )
 
     th.manual_seed(seed)
     batched = ProbabilisticEnsemble(obs_dim, act_dim, ensemble_size=ensemble_size, hidden_sizes=hidden_sizes)
@@ -505,7 +558,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 for n_envs in args.n_envs or [1]:
                     row = bench_planner(PLANNER_CONFIGS[name], _DTYPES[dt], n_envs, args.repeats, args.warmup, args.seed)
                     rows.append(row)
-                    print(_fmt_planner([row]).splitlines()[-1], flush=True)
+                    print(_fmt_planner([row]).splitlines()[-1].replace("| nan |", "| (later) |"), flush=True)
+        for row in rows:
+            cfg = PLANNER_CONFIGS[row["config"]]
+            peak = plan_peak_memory(cfg, _DTYPES[row["dtype"]], row["n_envs"], args.seed)
+            row["peak_mem_mib"], row["peak_mem_method"] = peak
         out["planner"] = rows
         print()
         print(_fmt_planner(rows))

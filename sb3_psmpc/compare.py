@@ -36,7 +36,9 @@ __all__ = [
     "main",
 ]
 
-ALGOS = ("psmpc", "mpc", "sac")
+#: ``psmpc-actor`` is PSMPC with ``distill=True``: its rows hold the actor's evaluations under ``psmpc-actor`` and
+#: the same run's planner under ``psmpc-actor/planner`` (the paper's Fig. 5 compares the two).
+ALGOS = ("psmpc", "mpc", "sac", "psmpc-actor")
 
 
 @dataclass
@@ -74,7 +76,7 @@ class EvalRow:
 
 
 def _make_model(spec: RunSpec, env: Any) -> Any:
-    if spec.algo in ("psmpc", "mpc"):
+    if spec.algo in ("psmpc", "mpc", "psmpc-actor"):
         from sb3_psmpc import MPC, PSMPC, load_hyperparams
 
         try:
@@ -82,9 +84,11 @@ def _make_model(spec: RunSpec, env: Any) -> Any:
         except KeyError:
             kwargs = {}
         kwargs.update(spec.overrides)
-        cls = PSMPC if spec.algo == "psmpc" else MPC
+        cls = MPC if spec.algo == "mpc" else PSMPC
         if spec.algo == "mpc":
             kwargs.pop("exploration", None)
+        if spec.algo == "psmpc-actor":
+            kwargs["distill"] = True
         return cls("MlpPolicy", env, seed=spec.seed, tensorboard_log=spec.log_dir, **kwargs)
     if spec.algo == "sac":
         from stable_baselines3 import SAC
@@ -111,29 +115,26 @@ class TimedEvalCallback(BaseCallback):
     def _on_training_start(self) -> None:
         self.start = time.perf_counter()
 
+    def _evaluate_one(self, policy: Any, algo: str, train_seconds: float, log_key: str) -> None:
+        returns, _ = evaluate_policy(
+            policy, self.eval_env, n_eval_episodes=self.spec.n_eval_episodes, deterministic=True, return_episode_rewards=True
+        )
+        self.rows.append(
+            EvalRow(algo, self.spec.env_id, self.spec.seed, self.num_timesteps, round(train_seconds, 3),
+                    float(np.mean(returns)), float(np.std(returns)))
+        )
+        self.logger.record(log_key, float(np.mean(returns)))
+
     def evaluate(self) -> None:
         began = time.perf_counter()
-        returns, _ = evaluate_policy(
-            self.model,
-            self.eval_env,
-            n_eval_episodes=self.spec.n_eval_episodes,
-            deterministic=True,
-            return_episode_rewards=True,
-        )
         train_seconds = began - self.start - self.eval_seconds
+        actor = getattr(self.model, "actor", None)
+        if self.spec.algo == "psmpc-actor" and actor is not None:
+            self._evaluate_one(self.model.policy, "psmpc-actor/planner", train_seconds, "eval/mean_reward")
+            self._evaluate_one(actor, "psmpc-actor", train_seconds, "eval/actor_mean_reward")
+        else:
+            self._evaluate_one(self.model, self.spec.algo, train_seconds, "eval/mean_reward")
         self.eval_seconds += time.perf_counter() - began
-        self.rows.append(
-            EvalRow(
-                self.spec.algo,
-                self.spec.env_id,
-                self.spec.seed,
-                self.num_timesteps,
-                round(train_seconds, 3),
-                float(np.mean(returns)),
-                float(np.std(returns)),
-            )
-        )
-        self.logger.record("eval/mean_reward", float(np.mean(returns)))
 
     def _on_step(self) -> bool:
         if self.spec.eval_freq > 0 and self.n_calls % self.spec.eval_freq == 0:

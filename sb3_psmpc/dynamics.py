@@ -24,6 +24,13 @@ from torch import nn
 __all__ = ["ProbabilisticEnsemble", "FitReport", "PlanningWeights"]
 
 _ACTIVATIONS = {"silu": F.silu, "relu": F.relu, "tanh": th.tanh, "elu": F.elu}
+# In place, for the rollout buffers: no new hidden-sized tensor per layer and step.
+_ACTIVATIONS_INPLACE = {
+    "silu": lambda x: F.silu(x, inplace=True),
+    "relu": lambda x: F.relu(x, inplace=True),
+    "tanh": lambda x: x.tanh_(),
+    "elu": lambda x: F.elu(x, inplace=True),
+}
 
 
 @dataclass
@@ -56,6 +63,9 @@ class PlanningWeights:
     max_logvar: th.Tensor
     activation: str
     dtype: th.dtype
+    #: Hidden-layer output buffers of :meth:`ProbabilisticEnsemble.rollout_step`, keyed by input shape: a rollout
+    #: makes one call per horizon step on the same shape, so allocating (and page-faulting) them once is enough.
+    workspace: dict[tuple[object, ...], list[th.Tensor]] = field(default_factory=dict, repr=False)
 
 
 class ProbabilisticEnsemble(nn.Module):
@@ -184,16 +194,33 @@ class ProbabilisticEnsemble(nn.Module):
             )
 
     def rollout_step(self, pw: PlanningWeights, raw_inputs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        """One model call on raw ``(obs, action)`` rows grouped ``(G, R, in)`` with prepared weights."""
-        act = _ACTIVATIONS[pw.activation]
+        """One model call on raw ``(obs, action)`` rows grouped ``(G, R, in)`` with prepared weights.
+
+        Hidden layers write into buffers kept in ``pw.workspace`` and are activated in place; the returned mean
+        and log-variance are fresh tensors, so callers may keep them across calls.
+        """
+        act = _ACTIVATIONS_INPLACE[pw.activation]
         hidden = raw_inputs.to(pw.dtype)
+        groups, rows = hidden.shape[0], hidden.shape[1]
         n_layers = len(pw.weights)
+        key = (groups, rows, th.is_inference_mode_enabled())
+        buffers = pw.workspace.get(key)
+        if buffers is None:
+            buffers = [hidden.new_empty(groups, rows, w.shape[-1]) for w in pw.weights[:-1]]
+            pw.workspace[key] = buffers
         for i, (weight, bias) in enumerate(zip(pw.weights, pw.biases)):
-            if hidden.shape[0] == 1:
+            out = buffers[i] if i < n_layers - 1 else None
+            if groups == 1:
                 # One group (Thompson sampling with one env): a plain matrix product, no batch dimension.
-                hidden = th.addmm(bias[0], hidden[0], weight[0]).unsqueeze(0)
-            else:
+                if out is None:
+                    hidden = th.addmm(bias[0], hidden[0], weight[0]).unsqueeze(0)
+                else:
+                    th.addmm(bias[0], hidden[0], weight[0], out=out[0])
+                    hidden = out
+            elif out is None:
                 hidden = th.baddbmm(bias, hidden, weight)
+            else:
+                hidden = th.baddbmm(bias, hidden, weight, out=out)
             if i < n_layers - 1:
                 hidden = act(hidden)
         mean, raw_logvar = hidden.float().split(self.out_dim, dim=-1)

@@ -129,47 +129,58 @@ class TrajectoryEvaluator:
             )
             state = state.reshape(state.shape[0], -1, obs_dim)
         state = state.contiguous()
-        rows = state.shape[0] * state.shape[1]
-        # Preallocated model input: obs and action are written into it in place each step.
-        inputs = th.empty(state.shape[0], state.shape[1], obs_dim + act_dim, device=device)
-        returns = th.zeros(state.shape[0], state.shape[1], device=device)
-        alive = th.ones(state.shape[0], state.shape[1], dtype=th.bool, device=device)
+        n_rows_groups, group_rows = state.shape[0], state.shape[1]
+        rows = n_rows_groups * group_rows
+        # Preallocated once per call, reused every step: the model input (obs and action written in place), the
+        # next state, the noise. Allocating them per step costs page faults and cache misses, not just malloc.
+        inputs = th.empty(n_rows_groups, group_rows, obs_dim + act_dim, device=device)
+        obs_in, act_in = inputs[..., :obs_dim], inputs[..., obs_dim:]
+        # Broadcasting views: one (E, N, A) action slice is copied straight into every particle's row, no
+        # repeat_interleave/expand-reshape intermediate.
+        if mode == "fixed":
+            act_dst = act_in.view(n_envs, n_cand, n_particles, act_dim)
+        else:
+            act_dst = act_in.view(n_rows_groups, n_envs, n_cand, per_group // (n_envs * n_cand), act_dim)
+        next_state = th.empty_like(state)
+        noise = th.empty(n_rows_groups, group_rows, obs_dim, device=device)
+        returns = th.zeros(n_rows_groups, group_rows, device=device)
+        alive = th.ones(n_rows_groups, group_rows, dtype=th.bool, device=device)
+        flat_act = act_in.reshape(rows, act_dim)  # a view: (G, R) merge over the row-major buffer
 
         for t in range(horizon):
             actions_t = action_sequences[:, :, t, :]
             if mode == "fixed":
-                actions_rows = actions_t.repeat_interleave(n_particles, dim=1)
+                act_dst.copy_(actions_t[:, :, None, :])
             else:
-                actions_rows = actions_t[None, :, :, None, :].expand(state.shape[0], n_envs, n_cand, per_member, act_dim)
-                actions_rows = actions_rows.reshape(state.shape[0], -1, act_dim)
+                act_dst.copy_(actions_t[None, :, :, None, :])
             if mode == "ts1":
-                state, returns, alive = self._shuffle_members(state, returns, alive, n_envs, n_cand, generator)
-            inputs[..., :obs_dim] = state
-            inputs[..., obs_dim:] = actions_rows
+                shuffled, returns, alive = self._shuffle_members(state, returns, alive, n_envs, n_cand, generator)
+                state.copy_(shuffled)
+            obs_in.copy_(state)
             if mode == "expectation":
                 mean, _ = ens.rollout_step(pw, inputs.expand(n_groups, -1, -1))
                 mean = mean.mean(dim=0, keepdim=True)
-                sample = mean
+                th.add(state, mean[..., :obs_dim], out=next_state)
             else:
                 mean, logvar = ens.rollout_step(pw, inputs)
-                noise = th.randn(mean.shape, generator=generator, device=device)
-                sample = mean + th.exp(0.5 * logvar) * noise
-            next_state = state + sample[..., :obs_dim]
-            flat_obs, flat_act, flat_next = (
-                state.reshape(rows, obs_dim),
-                actions_rows.reshape(rows, act_dim),
-                next_state.reshape(rows, obs_dim),
-            )
+                th.randn(noise.shape, generator=generator, device=device, out=noise)
+                # next = state + mean + exp(logvar / 2) * noise, with the std computed in place on a fresh tensor.
+                std = logvar[..., :obs_dim].mul(0.5).exp_()
+                th.add(state, mean[..., :obs_dim], out=next_state)
+                next_state.addcmul_(std, noise)
+            flat_obs, flat_next = state.view(rows, obs_dim), next_state.view(rows, obs_dim)
             if ens.learn_reward:
                 reward = mean[..., obs_dim].reshape(rows)
             else:
                 assert self.reward_fn is not None
                 reward = self._check_reward(self.reward_fn(flat_obs, flat_act, flat_next), rows, "reward_fn")
-            returns = returns + th.where(alive, reward.reshape(alive.shape), th.zeros((), device=device))
-            if self.termination_fn is not None:
+            if self.termination_fn is None:
+                returns.add_(reward.view(alive.shape))  # every particle stays alive: no mask needed
+            else:
+                returns = returns + th.where(alive, reward.reshape(alive.shape), th.zeros((), device=device))
                 done = self._check_reward(self.termination_fn(flat_obs, flat_act, flat_next), rows, "termination_fn")
                 alive = alive & ~done.reshape(alive.shape).bool()
-            state = next_state
+            state, next_state = next_state, state
         self.model_evaluations += rows * horizon * (n_groups if mode == "expectation" else 1)
 
         returns = th.nan_to_num(returns, nan=-1e10, posinf=-1e10, neginf=-1e10)

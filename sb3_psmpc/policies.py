@@ -356,12 +356,15 @@ class ActorPolicy(BasePolicy):
         )
         return data
 
-    def distribution(self, obs: th.Tensor) -> th.distributions.Normal:
-        """Gaussian over actions scaled to ``[-1, 1]``."""
+    def _mean_log_std(self, obs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         hidden = self.body((obs - self.obs_mean) / self.obs_std)
         raw_mean, log_std = self.head(hidden).split(self.action_dim, dim=-1)
-        log_std = log_std.clamp(*self.log_std_bounds)
-        return th.distributions.Normal(th.tanh(raw_mean), log_std.exp())
+        return th.tanh(raw_mean), log_std.clamp(*self.log_std_bounds)
+
+    def distribution(self, obs: th.Tensor) -> th.distributions.Normal:
+        """Gaussian over actions scaled to ``[-1, 1]``."""
+        mean, log_std = self._mean_log_std(obs)
+        return th.distributions.Normal(mean, log_std.exp())
 
     def _to_unit(self, action: th.Tensor) -> th.Tensor:
         return 2.0 * (action - self.action_low) / (self.action_high - self.action_low) - 1.0
@@ -374,8 +377,10 @@ class ActorPolicy(BasePolicy):
         return self.distribution(obs).log_prob(self._to_unit(action)).sum(dim=-1)
 
     def forward(self, obs: th.Tensor, deterministic: bool = True) -> th.Tensor:
-        dist = self.distribution(obs)
-        return self._from_unit(dist.mean if deterministic else dist.sample())
+        if deterministic:
+            # No distribution object: keeps the graph export-friendly (ONNX, torch.export).
+            return self._from_unit(self._mean_log_std(obs)[0])
+        return self._from_unit(self.distribution(obs).sample())
 
     def _predict(self, observation: th.Tensor, deterministic: bool = False) -> th.Tensor:  # type: ignore[override]
         return self(observation.float().reshape(observation.shape[0], -1), deterministic)

@@ -14,9 +14,11 @@ import warnings
 import zipfile
 from typing import Any, ClassVar, TypeVar
 
+import gymnasium as gym
 import numpy as np
 import torch as th
 from gymnasium import spaces
+from gymnasium.wrappers import FlattenObservation
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import BasePolicy
@@ -28,7 +30,7 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_psmpc.buffers import TransitionBuffer
 from sb3_psmpc.policies import ActorPolicy, MPCPolicy, PlanState
-from sb3_psmpc.rewards import get_reward_spec
+from sb3_psmpc.rewards import GoalEnvReward, get_reward_spec, goal_layout, is_goal_space
 
 __all__ = ["PSMPC", "MPC"]
 
@@ -155,6 +157,19 @@ class PSMPC(BaseAlgorithm):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ) -> None:
+        self._goal_layout: dict[str, slice] | None = None
+        self._goal_reward_fn: GoalEnvReward | None = None
+        env_id = _env_id(env)
+        if isinstance(env, str) and _init_setup_model:
+            env = gym.make(env)
+        if isinstance(env, gym.Env) and is_goal_space(env.observation_space):
+            # GoalEnv: the model sees the flattened Dict; the planner scores predicted achieved goals with the
+            # env's own compute_reward.
+            self._goal_layout = goal_layout(env.observation_space)
+            self._goal_reward_fn = GoalEnvReward(env_id, self._goal_layout, env.unwrapped.compute_reward)  # type: ignore[attr-defined]
+            env = FlattenObservation(env)
+        elif isinstance(env, VecEnv) and is_goal_space(env.observation_space):
+            raise ValueError("Pass a GoalEnv (Dict observations) as a gymnasium.Env, not a VecEnv, so PSMPC can flatten it")
         if env is not None and not isinstance(env, str) and hasattr(env, "observation_space"):
             _check_observation_space(env.observation_space)  # before SB3's own, less specific, checks
         super().__init__(
@@ -208,7 +223,7 @@ class PSMPC(BaseAlgorithm):
         self._act_with = "planner"
         self._distill_states: list[np.ndarray] = []
         self._distill_labels: list[np.ndarray] = []
-        self.env_id = _env_id(env)
+        self.env_id = env_id
         self._n_updates = 0
         self._episodes_since_fit = 0
         self._plan_state: PlanState | None = None
@@ -228,7 +243,7 @@ class PSMPC(BaseAlgorithm):
     # ------------------------------------------------------------------ set-up
     def _resolve_rewards(self) -> tuple[Any, Any, bool]:
         spec = get_reward_spec(self.env_id)
-        reward_fn = self.reward_fn if self.reward_fn is not None else (spec.reward_fn if spec else None)
+        reward_fn = self.reward_fn if self.reward_fn is not None else (spec.reward_fn if spec else self._goal_reward_fn)
         termination_fn = self.termination_fn if self.termination_fn is not None else (spec.termination_fn if spec else None)
         learn_reward = self.learn_reward if self.learn_reward is not None else reward_fn is None
         if learn_reward and self.learn_reward is None:
@@ -507,10 +522,22 @@ class PSMPC(BaseAlgorithm):
         deterministic: bool = False,
     ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
         """Act with the planner or the distilled actor, as :attr:`act_with` says (same signature as SB3)."""
+        if isinstance(observation, dict) and self._goal_layout is not None:
+            observation = self._flatten_goal_obs(observation)
         if self._act_with == "actor":
             assert self.policy.actor is not None
             return self.policy.actor.predict(observation, state, episode_start, deterministic)
         return self.policy.predict(observation, state, episode_start, deterministic)
+
+    def _flatten_goal_obs(self, observation: dict[str, np.ndarray]) -> np.ndarray:
+        assert self._goal_layout is not None
+        parts = [np.asarray(observation[key], dtype=np.float32) for key in self._goal_layout]
+        flat_size = sum(s.stop - s.start for s in self._goal_layout.values())
+        vectorized = parts[0].ndim > 1
+        n = parts[0].shape[0] if vectorized else 1
+        flat = np.concatenate([p.reshape(n, -1) for p in parts], axis=-1)
+        assert flat.shape[-1] == flat_size
+        return flat if vectorized else flat[0]
 
     def export_actor(self, path: str | pathlib.Path) -> None:
         """Write the distilled actor alone as an SB3 policy file (``ActorPolicy.load(path)`` reads it)."""

@@ -15,9 +15,10 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
 import torch as th
 
-__all__ = ["RewardSpec", "REWARD_SPECS", "get_reward_spec", "register_reward"]
+__all__ = ["RewardSpec", "REWARD_SPECS", "get_reward_spec", "register_reward", "is_goal_space", "goal_layout", "GoalEnvReward"]
 
 TransitionFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
 
@@ -133,3 +134,61 @@ def get_reward_spec(env_id: str | None) -> RewardSpec | None:
         # Our own envs register their rewards when their module is imported.
         import sb3_psmpc.envs  # noqa: F401
     return REWARD_SPECS.get(env_id)
+
+
+# ---------------------------------------------------------------- GoalEnv (gymnasium-robotics)
+GOAL_KEYS = frozenset({"observation", "achieved_goal", "desired_goal"})
+
+
+def is_goal_space(space: object) -> bool:
+    """A ``Dict`` observation space of a GoalEnv (``observation``, ``achieved_goal``, ``desired_goal``)."""
+    from gymnasium import spaces
+
+    return isinstance(space, spaces.Dict) and set(space.spaces) == GOAL_KEYS
+
+
+def goal_layout(space: object) -> dict[str, slice]:
+    """Where each key lands in the flat vector of ``gymnasium.spaces.flatten`` (the Dict's own key order)."""
+    from gymnasium import spaces
+
+    assert isinstance(space, spaces.Dict)
+    layout, start = {}, 0
+    for key, sub in space.spaces.items():
+        size = int(np.prod(sub.shape))
+        layout[key] = slice(start, start + size)
+        start += size
+    return layout
+
+
+class GoalEnvReward:
+    """Planner reward from a GoalEnv's own vectorised ``compute_reward`` on predicted achieved goals.
+
+    It runs the env's numpy function, so each call copies the predicted goals to the host: exact, but slower
+    than a torch reward on a GPU. Pickles as (env id, layout): the env is made again where it is loaded.
+
+    :param env_id: gymnasium id of the GoalEnv
+    :param layout: slices of ``achieved_goal`` and ``desired_goal`` in the flat observation (:func:`goal_layout`)
+    :param compute_reward: the env's ``compute_reward``, if at hand (else made from ``env_id`` on first use)
+    """
+
+    def __init__(
+        self, env_id: str | None, layout: dict[str, slice], compute_reward: Callable[..., object] | None = None
+    ) -> None:
+        self.env_id = env_id
+        self.layout = layout
+        self._compute_reward = compute_reward
+
+    def __getstate__(self) -> dict[str, object]:
+        return {"env_id": self.env_id, "layout": self.layout, "_compute_reward": None}
+
+    def __call__(self, obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+        if self._compute_reward is None:
+            import gymnasium as gym
+
+            if self.env_id is None:
+                raise ValueError("GoalEnvReward needs an env id or a compute_reward function")
+            self._compute_reward = gym.make(self.env_id).unwrapped.compute_reward  # type: ignore[attr-defined]
+        achieved = next_obs[:, self.layout["achieved_goal"]].detach().cpu().numpy()
+        desired = next_obs[:, self.layout["desired_goal"]].detach().cpu().numpy()
+        values = np.asarray(self._compute_reward(achieved, desired, None), dtype=np.float32).reshape(-1)
+        return th.as_tensor(values, device=next_obs.device)

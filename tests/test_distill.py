@@ -123,3 +123,14 @@ def test_label_modes(distilled) -> None:
     assert (np.abs(mean_labels) <= 2.0).all()
     with pytest.raises(ValueError, match="relabel"):
         distilled.policy.label_states(states, "executed")
+
+
+def test_onnx_export_matches_torch(distilled, tmp_path) -> None:
+    import importlib.util
+    import pathlib
+
+    path = pathlib.Path(__file__).parent.parent / "examples" / "export_actor_onnx.py"
+    spec = importlib.util.spec_from_file_location("export_actor_onnx", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    assert module.export_onnx(distilled.actor, str(tmp_path / "actor.onnx")) < 1e-5

@@ -1,0 +1,149 @@
+"""Distillation benchmark of issue #3 (the paper's Fig. 5): planner vs distilled actor, same runs.
+
+    python benchmarks/distill.py --envs Pendulum-v1 InvertedPendulum-v5 Reacher-v5 --seeds 0 1 2 --out results/distill
+
+Each run is PSMPC with ``distill=True`` and the env's YAML config at the sample-efficiency budget; every
+``budget/4`` steps both the planner and the actor are evaluated on 10 deterministic episodes (same harness as
+``benchmarks/sample_efficiency.py``). Then the action latency of each (one observation, CPU, median of 1,000
+actor calls and of 20 planner calls) is measured on the final model in the same process, and printed as a ratio.
+Writes ``results.csv``, ``latency.csv``, ``summary.md`` and ``planner_vs_actor.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import sys
+import time
+
+import numpy as np
+
+from sb3_psmpc.compare import RunSpec, read_csv, run_many
+
+BUDGETS = {"Pendulum-v1": 2_000, "InvertedPendulum-v5": 3_000, "Reacher-v5": 5_000, "sb3_psmpc/Arm7DoFReach-v0": 15_000}
+RANDOM_RETURN = {"Pendulum-v1": -1230.0, "InvertedPendulum-v5": 8.0, "Reacher-v5": -43.0}  # measured, see docs
+
+
+def latency(model_path: str, env_id: str, n_actor: int = 1000, n_planner: int = 20) -> tuple[float, float]:
+    """Median seconds per single-observation action of the actor and of the planner."""
+    import gymnasium as gym
+
+    import sb3_psmpc.envs  # noqa: F401
+    from sb3_psmpc import PSMPC
+
+    model = PSMPC.load(model_path, device="cpu")
+    obs, _ = gym.make(env_id).reset(seed=0)
+    assert model.actor is not None
+
+    def median_time(fn, n: int) -> float:
+        times = []
+        for _ in range(n):
+            began = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - began)
+        return float(np.median(times))
+
+    for _ in range(10):
+        model.actor.predict(obs, deterministic=True)
+    actor_s = median_time(lambda: model.actor.predict(obs, deterministic=True), n_actor)
+    model.policy.predict(obs, deterministic=True)
+    planner_s = median_time(lambda: model.policy.predict(obs, deterministic=True), n_planner)
+    return actor_s, planner_s
+
+
+def plot(rows, path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    envs = sorted({r.env_id for r in rows})
+    fig, axes = plt.subplots(1, len(envs), figsize=(5 * len(envs), 3.6), squeeze=False)
+    for ax, env_id in zip(axes[0], envs):
+        for algo, label in (("psmpc-actor/planner", "PSMPC planner"), ("psmpc-actor", "distilled actor")):
+            runs = [r for r in rows if r.env_id == env_id and r.algo == algo]
+            steps = sorted({r.timesteps for r in runs})
+            mean = np.array([np.mean([r.eval_mean for r in runs if r.timesteps == s]) for s in steps])
+            std = np.array([np.std([r.eval_mean for r in runs if r.timesteps == s]) for s in steps])
+            ax.plot(steps, mean, marker="o", label=label)
+            ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
+        ax.set(title=env_id, xlabel="env steps", ylabel="eval return")
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--envs", nargs="+", default=["Pendulum-v1", "InvertedPendulum-v5", "Reacher-v5"])
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--n-eval-episodes", type=int, default=10)
+    parser.add_argument("--budget", type=int, default=None, help="override every env's budget (smoke runs)")
+    parser.add_argument("--out", default="results/distill")
+    args = parser.parse_args(argv)
+
+    os.makedirs(args.out, exist_ok=True)
+    csv_path = os.path.join(args.out, "results.csv")
+    specs = []
+    for env_id in args.envs:
+        budget = args.budget or BUDGETS[env_id]
+        for seed in args.seeds:
+            specs.append(
+                RunSpec(
+                    "psmpc-actor",
+                    env_id,
+                    seed,
+                    budget,
+                    max(budget // 4, 1),
+                    args.n_eval_episodes,
+                    log_dir=os.path.join(args.out, "models"),
+                )
+            )
+    run_many(specs, args.workers, csv_path=csv_path)
+    rows = read_csv(csv_path)
+
+    lat_rows = []
+    for spec in specs:
+        path = os.path.join(args.out, "models", f"psmpc-actor_{spec.env_id.replace('/', '_')}_{spec.seed}.zip")
+        actor_s, planner_s = latency(path, spec.env_id)
+        lat_rows.append((spec.env_id, spec.seed, actor_s, planner_s, planner_s / actor_s))
+    with open(os.path.join(args.out, "latency.csv"), "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["env_id", "seed", "actor_s", "planner_s", "planner_over_actor"])
+        writer.writerows(lat_rows)
+
+    lines = [
+        "| env | seed | planner return | actor return | actor/planner (from random) | actor s | planner s | ratio |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for env_id, seed, actor_s, planner_s, ratio in lat_rows:
+        final = max(r.timesteps for r in rows if r.env_id == env_id and r.seed == seed)
+        planner = next(
+            r.eval_mean
+            for r in rows
+            if (r.env_id, r.seed, r.timesteps, r.algo) == (env_id, seed, final, "psmpc-actor/planner")
+        )
+        actor = next(
+            r.eval_mean for r in rows if (r.env_id, r.seed, r.timesteps, r.algo) == (env_id, seed, final, "psmpc-actor")
+        )
+        base = RANDOM_RETURN.get(env_id, 0.0)
+        frac = (actor - base) / (planner - base) if planner != base else float("nan")
+        lines.append(
+            f"| {env_id} | {seed} | {planner:.1f} | {actor:.1f} | {frac:.2f} | {actor_s:.2e} | {planner_s:.3f} | "
+            f"{ratio:.0f}x |"
+        )
+    text = "\n".join(lines)
+    with open(os.path.join(args.out, "summary.md"), "w") as f:
+        f.write(f"Command: {' '.join(sys.argv)}\n\n{text}\n")
+    try:
+        plot(rows, os.path.join(args.out, "planner_vs_actor.png"))
+    except ImportError:
+        pass
+    print(text)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,71 @@
+"""Train PSMPC with distillation, export the actor alone, then to ONNX, and check ONNX == torch.
+
+    python examples/export_actor_onnx.py --steps 1200 --out runs/actor
+
+The ONNX graph is checked with ``onnx.reference.ReferenceEvaluator`` (pure Python, no onnxruntime needed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+import numpy as np
+import torch as th
+
+from sb3_psmpc import PSMPC, load_hyperparams
+from sb3_psmpc.policies import ActorPolicy
+
+
+class DeterministicActor(th.nn.Module):
+    """The actor's deterministic action as a plain ``obs -> action`` module for export."""
+
+    def __init__(self, actor: ActorPolicy) -> None:
+        super().__init__()
+        self.actor = actor
+
+    def forward(self, obs: th.Tensor) -> th.Tensor:
+        return self.actor(obs, deterministic=True)
+
+
+def export_onnx(actor: ActorPolicy, path: str) -> float:
+    """Write ``path`` and return the max |ONNX - torch| over random observations."""
+    import onnx
+    from onnx.reference import ReferenceEvaluator
+
+    module = DeterministicActor(actor).eval()
+    obs_dim = actor.observation_space.shape[0]
+    example = th.zeros(1, obs_dim)
+    batch = th.export.Dim("batch", min=1)
+    th.onnx.export(module, (example,), path, input_names=["obs"], output_names=["action"], dynamic_shapes={"obs": {0: batch}})
+    onnx.checker.check_model(onnx.load(path))
+    obs = np.random.default_rng(0).uniform(-1, 1, size=(64, obs_dim)).astype(np.float32)
+    (onnx_action,) = ReferenceEvaluator(path).run(None, {"obs": obs})
+    with th.no_grad():
+        torch_action = module(th.as_tensor(obs)).numpy()
+    return float(np.abs(onnx_action - torch_action).max())
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", default="Pendulum-v1")
+    parser.add_argument("--steps", type=int, default=1200)
+    parser.add_argument("--out", default="runs/actor")
+    parser.add_argument("--overrides", default="{}", help="JSON kwargs for PSMPC")
+    args = parser.parse_args()
+    import json
+
+    os.makedirs(args.out, exist_ok=True)
+    kwargs = {**load_hyperparams(args.env), **json.loads(args.overrides)}
+    model = PSMPC("MlpPolicy", args.env, seed=0, distill=True, **kwargs)
+    model.learn(args.steps)
+    actor_path = os.path.join(args.out, "actor.pt")
+    model.export_actor(actor_path)
+    actor = ActorPolicy.load(actor_path)
+    error = export_onnx(actor, os.path.join(args.out, "actor.onnx"))
+    print(f"exported {actor_path} and actor.onnx; max |onnx - torch| = {error:.2e}")
+    assert error < 1e-5, "ONNX output differs from torch"
+
+
+if __name__ == "__main__":
+    main()

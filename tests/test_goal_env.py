@@ -1,0 +1,49 @@
+"""GoalEnv path on gymnasium-robotics' FetchReachDense-v4 (skipped where the robotics extra is not installed)."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+
+gymnasium_robotics = pytest.importorskip("gymnasium_robotics")
+gym.register_envs(gymnasium_robotics)
+
+from sb3_psmpc import PSMPC  # noqa: E402
+from sb3_psmpc.rewards import GoalEnvReward, goal_layout  # noqa: E402
+
+ENV_ID = "FetchReachDense-v4"
+
+
+def test_goal_reward_matches_env_on_real_transitions() -> None:
+    env = gym.make(ENV_ID)
+    layout = goal_layout(env.observation_space)
+    reward_fn = GoalEnvReward(ENV_ID, layout)  # made from the id, as after a load
+    obs, _ = env.reset(seed=0)
+    flat = lambda o: np.concatenate([o[k].ravel() for k in layout])  # noqa: E731
+    rows, rewards = [], []
+    for _ in range(40):
+        action = env.action_space.sample()
+        next_obs, reward, *_ = env.step(action)
+        rows.append((flat(obs), action, flat(next_obs)))
+        rewards.append(reward)
+        obs = next_obs
+    o, a, n = (th.as_tensor(np.array(x), dtype=th.float32) for x in zip(*rows))
+    ours = reward_fn(o, a, n).numpy()
+    np.testing.assert_allclose(ours, np.array(rewards), atol=1e-6)
+
+
+def test_psmpc_on_fetch_reach(tiny_kwargs) -> None:
+    model = PSMPC("MlpPolicy", ENV_ID, seed=0, **tiny_kwargs)
+    assert model.policy.reward_fn is not None and not model.policy.learn_reward
+    assert model.observation_space.shape == (16,)
+    model.learn(120)
+    raw = gym.make(ENV_ID)
+    obs, _ = raw.reset(seed=1)
+    action, _ = model.predict(obs, deterministic=True)  # Dict observation straight from the env
+    assert action.shape == (4,)
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    mean, _ = evaluate_policy(model, raw, n_eval_episodes=1)
+    assert np.isfinite(mean)

@@ -1,0 +1,116 @@
+"""Fast checks of the speed paths of issue #4: bf16 rollouts, many envs per call, the benchmark entry point."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch as th
+
+from sb3_psmpc.benchmark import PlannerConfig, main, make_ensemble, with_realistic_deltas
+from sb3_psmpc.dynamics import ProbabilisticEnsemble
+from sb3_psmpc.planning import CEMOptimizer, Planner, TrajectoryEvaluator
+from sb3_psmpc.rewards import half_cheetah_reward
+
+OBS, ACT = 17, 6
+
+
+def small_ensemble(seed: int = 0) -> ProbabilisticEnsemble:
+    cfg = PlannerConfig("test", ensemble_size=3, hidden_sizes=(64, 64))
+    # Deltas of a fitted model's size, so that returns depend on the model and the bf16 check has teeth.
+    return with_realistic_deltas(make_ensemble(cfg, seed), seed=seed)
+
+
+@pytest.mark.parametrize("propagation", ["tsinf", "ts1", "expectation", "fixed"])
+def test_bf16_returns_agree_with_fp32(propagation: str) -> None:
+    # bf16 keeps 8 mantissa bits (relative rounding 2^-9 ~ 0.2% per value), products accumulate in fp32
+    # (oneDNN), and the reward terms are computed in fp32 on fp32 states. Over 8 steps the errors of the
+    # state compound; measured errors on this setup are 0.1-0.6% (seeds 0-4), so 2% leaves room without
+    # letting a wrong cast (e.g. bf16 states or returns, ~1e-2 per step accumulating) pass.
+    ens = small_ensemble()
+    gen = th.Generator().manual_seed(0)
+    obs = th.randn(2, OBS, generator=gen)
+    cand = th.rand(2, 64, 8, ACT, generator=gen) * 2 - 1
+    members = th.tensor([0, 2]) if propagation == "fixed" else None
+    returns = {}
+    for dtype in (th.float32, th.bfloat16):
+        ev = TrajectoryEvaluator(ens, half_cheetah_reward, None, 6, "tsinf" if propagation == "fixed" else propagation, dtype)
+        with th.inference_mode():
+            returns[dtype] = ev.evaluate(obs, cand, members, th.Generator().manual_seed(1))
+    ref, low = returns[th.float32], returns[th.bfloat16]
+    assert low.dtype == th.float32
+    rel = float((low - ref).norm() / ref.norm())
+    assert rel < 0.02, rel
+    # What CEM uses is the ranking: most of the top-10 candidates must be the same.
+    for e in range(2):
+        top_ref, top_low = set(ref[e].topk(10).indices.tolist()), set(low[e].topk(10).indices.tolist())
+        assert len(top_ref & top_low) >= 7
+
+
+@pytest.mark.parametrize("propagation", ["tsinf", "ts1", "expectation", "fixed"])
+def test_many_envs_shapes_and_per_env_equivalence(propagation: str) -> None:
+    ens = small_ensemble()
+    n_envs, n_cand, horizon = 3, 8, 4
+    gen = th.Generator().manual_seed(0)
+    obs = th.randn(n_envs, OBS, generator=gen)
+    cand = th.rand(n_envs, n_cand, horizon, ACT, generator=gen) * 2 - 1
+    members = th.tensor([2, 0, 1]) if propagation == "fixed" else None
+    ev = TrajectoryEvaluator(ens, half_cheetah_reward, None, 3, "tsinf" if propagation == "fixed" else propagation)
+    with th.inference_mode():
+        batched = ev.evaluate(obs, cand, members, th.Generator().manual_seed(1))
+    assert batched.shape == (n_envs, n_cand)
+    assert ev.model_evaluations > 0
+    if propagation in ("expectation",):
+        # Deterministic: each env alone must give the same returns as in the batch (rows must not mix envs).
+        for e in range(n_envs):
+            with th.inference_mode():
+                alone = ev.evaluate(obs[e : e + 1], cand[e : e + 1])
+            th.testing.assert_close(alone[0], batched[e], rtol=1e-5, atol=1e-5)
+    planner = Planner(ev, CEMOptimizer(16, 4, 2), -th.ones(ACT), th.ones(ACT), horizon)
+    result = planner.plan(obs, planner.initial_mean(n_envs), None, members, th.Generator().manual_seed(2))
+    assert result.solution.shape == (n_envs, horizon, ACT)
+    assert bool(th.isfinite(result.solution).all())
+
+
+def test_fixed_member_no_noise_matches_member_alone_per_env() -> None:
+    # The Thompson path with several envs: env e's rows must go through member members[e] only.
+    ens = small_ensemble()
+    with th.no_grad():
+        ens.max_logvar.fill_(-30.0)
+        ens.min_logvar.fill_(-40.0)  # noise ~1e-7: the rollout is the members' means
+    obs = th.randn(3, OBS)
+    cand = th.rand(3, 4, 3, ACT) * 2 - 1
+    members = th.tensor([1, 0, 2])
+    ev = TrajectoryEvaluator(ens, half_cheetah_reward, None, 3, "tsinf")
+    with th.inference_mode():
+        batched = ev.evaluate(obs, cand, members)
+        for e in range(3):
+            alone = ev.evaluate(obs[e : e + 1], cand[e : e + 1], members[e : e + 1])
+            th.testing.assert_close(alone[0], batched[e], rtol=1e-4, atol=1e-4)
+
+
+def test_benchmark_planner_entry_point_writes_json(tmp_path: Path) -> None:
+    out = tmp_path / "planner.json"
+    cmd = [sys.executable, "-m", "sb3_psmpc.benchmark", "planner", "--tiny", "--threads", "1"]
+    proc = subprocess.run(cmd + ["--dtype", "float32", "bfloat16", "--json", str(out)], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert "% of fp32 roofline" in proc.stdout
+    rows = json.loads(out.read_text())["planner"]
+    assert [r["dtype"] for r in rows] == ["float32", "bfloat16"]
+    for r in rows:
+        assert r["plan_s"] > 0 and r["evals_per_s"] > 0 and 0 < r["fraction_of_float32_roofline"]
+        assert r["peak_mem_mib"] >= 0 and r["peak_mem_method"]
+    assert "accuracy_rel_error" in rows[1]
+
+
+def test_benchmark_n_envs_and_refit_write_json(tmp_path: Path) -> None:
+    out = tmp_path / "n_envs.json"
+    result = main(["planner", "--tiny", "--n-envs", "1", "2", "--repeats", "2", "--warmup", "1", "--json", str(out)])
+    assert [r["n_envs"] for r in result["planner"]] == [1, 2]
+    assert json.loads(out.read_text())["planner"][1]["plan_s_per_env"] > 0
+    refit = main(["refit", "--tiny", "--json", str(tmp_path / "refit.json")])["refit"]
+    assert refit["epochs_run_batched"] == refit["epochs"] and refit["epochs_run_loop"] == [refit["epochs"]] * 5
+    assert refit["speedup"] > 0
