@@ -120,8 +120,15 @@ class TimedEvalCallback(BaseCallback):
             policy, self.eval_env, n_eval_episodes=self.spec.n_eval_episodes, deterministic=True, return_episode_rewards=True
         )
         self.rows.append(
-            EvalRow(algo, self.spec.env_id, self.spec.seed, self.num_timesteps, round(train_seconds, 3),
-                    float(np.mean(returns)), float(np.std(returns)))
+            EvalRow(
+                algo,
+                self.spec.env_id,
+                self.spec.seed,
+                self.num_timesteps,
+                round(train_seconds, 3),
+                float(np.mean(returns)),
+                float(np.std(returns)),
+            )
         )
         self.logger.record(log_key, float(np.mean(returns)))
 
@@ -164,10 +171,15 @@ def run_one(spec: RunSpec) -> list[EvalRow]:
     return rows
 
 
-def run_many(specs: Sequence[RunSpec], workers: int = 2, csv_path: str | None = None) -> list[EvalRow]:
-    """Run jobs in a local process pool (``workers=1``: in this process), in the order given.
+def run_many(
+    specs: Sequence[RunSpec], workers: int = 2, csv_path: str | None = None, ray_address: str | None = None
+) -> list[EvalRow]:
+    """Run jobs in a local process pool (``workers=1``: in this process), or as Ray tasks, in the order given.
 
     With ``csv_path``, the CSV is rewritten as each job finishes, so a long sweep keeps what it has done.
+
+    :param ray_address: a Ray cluster to send the jobs to (``"auto"``, ``"ray://host:10001"``, or ``"local"`` to
+        start one on this machine); needs the ``ray`` extra
     """
     rows: list[EvalRow] = []
 
@@ -175,6 +187,22 @@ def run_many(specs: Sequence[RunSpec], workers: int = 2, csv_path: str | None = 
         rows.extend(job_rows)
         if csv_path:
             write_csv(rows, csv_path)
+
+    if ray_address is not None:
+        try:
+            import ray
+        except ImportError as error:
+            raise ImportError("--ray-address needs Ray: pip install 'sb3-psmpc[ray]'") from error
+        if not ray.is_initialized():
+            ray.init(
+                address=None if ray_address == "local" else ray_address, num_cpus=workers if ray_address == "local" else None
+            )
+        remote_run = ray.remote(num_cpus=1)(run_one)
+        pending = [remote_run.remote(spec) for spec in specs]
+        while pending:
+            finished, pending = ray.wait(pending, num_returns=1)
+            done(ray.get(finished[0]))
+        return rows
 
     if workers <= 1:
         for spec in specs:
@@ -278,6 +306,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--overrides", type=json.loads, default={}, help="JSON kwargs for PSMPC/MPC, e.g. '{\"horizon\": 10}'")
     parser.add_argument("--out", default="results/compare")
     parser.add_argument("--log-dir", default=None, help="TensorBoard logs and saved models go here")
+    parser.add_argument("--ray-address", default=None, help='run the jobs on a Ray cluster ("local" starts one here)')
     args = parser.parse_args(argv)
 
     from sb3_psmpc import load_hyperparams
@@ -294,7 +323,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                 overrides = args.overrides if algo != "sac" else {}
                 specs.append(RunSpec(algo, env_id, seed, budget, eval_freq, args.n_eval_episodes, overrides, args.log_dir))
     os.makedirs(args.out, exist_ok=True)
-    rows = run_many(specs, args.workers, csv_path=os.path.join(args.out, "results.csv"))
+    rows = run_many(specs, args.workers, csv_path=os.path.join(args.out, "results.csv"), ray_address=args.ray_address)
     table = summarize(rows)
     with open(os.path.join(args.out, "summary.md"), "w") as f:
         f.write(table + "\n")

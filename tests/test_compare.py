@@ -1,0 +1,38 @@
+"""The comparison harness on a tiny budget: CSV, markdown summary and PNG come out, for each algorithm."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import pytest
+
+from sb3_psmpc.compare import RunSpec, main, read_csv, run_many, summarize
+
+TINY = {"horizon": 4, "population_size": 16, "num_elites": 4, "cem_iterations": 1, "model_epochs": 2,
+        "learning_starts": 20, "ensemble_size": 2, "num_particles": 2, "policy_kwargs": {"net_arch": [16]}}
+
+
+def test_harness_writes_csv_summary_and_plot(tmp_path) -> None:
+    out = tmp_path / "cmp"
+    main(["--algos", "psmpc", "mpc", "sac", "psmpc-actor", "--envs", "Pendulum-v1", "--seeds", "0", "--budget", "60",
+          "--eval-freq", "30", "--n-eval-episodes", "1", "--workers", "1", "--overrides", json.dumps(TINY), "--out", str(out)])
+    rows = read_csv(str(out / "results.csv"))
+    algos = {r.algo for r in rows}
+    assert algos == {"psmpc", "mpc", "sac", "psmpc-actor", "psmpc-actor/planner"}
+    assert {r.timesteps for r in rows if r.algo == "psmpc"} == {30, 60}
+    assert all(r.train_seconds >= 0 for r in rows)
+    summary = (out / "summary.md").read_text()
+    assert "| Pendulum-v1 | sac | 60 |" in summary
+    assert os.path.getsize(out / "curves.png") > 1000
+
+
+def test_ray_path_with_a_local_cluster(tmp_path) -> None:
+    ray = pytest.importorskip("ray")
+    specs = [RunSpec("psmpc", "Pendulum-v1", seed, 40, 40, 1, TINY) for seed in (0, 1)]
+    try:
+        rows = run_many(specs, workers=2, csv_path=str(tmp_path / "r.csv"), ray_address="local")
+    finally:
+        ray.shutdown()
+    assert sorted(r.seed for r in rows) == [0, 1]
+    assert "| Pendulum-v1 | psmpc | 40 |" in summarize(rows)
