@@ -14,7 +14,7 @@ import argparse
 import os
 import sys
 
-from sb3_psmpc.compare import RunSpec, plot, read_csv, run_many, summarize
+from sb3_psmpc.compare import RunSpec, plot, read_csv, run_many, summarize, write_csv
 
 # env id: (budget in env steps, PSMPC target mean return over seeds, each seed meeting it)
 TARGETS = {
@@ -34,21 +34,45 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--n-eval-episodes", type=int, default=10)
     parser.add_argument("--out", default="results/sample_efficiency")
     parser.add_argument("--summarize-only", action="store_true", help="rebuild summary.md and the plot from results.csv")
+    parser.add_argument(
+        "--order",
+        choices=["algo", "env"],
+        default="algo",
+        help="job order: every env of an algo first ('algo'), or every algo of an env first ('env')",
+    )
+    parser.add_argument(
+        "--eval-points", type=int, default=2, help="evaluations per run, evenly spaced, the last at the budget"
+    )
     args = parser.parse_args(argv)
 
     csv_path = os.path.join(args.out, "results.csv")
+    # Rows of an earlier (cut-short) sweep into the same folder are kept; finished runs are not repeated.
+    previous_rows = [
+        r
+        for name in ("results.csv", "results_new.csv")
+        if os.path.exists(os.path.join(args.out, name))
+        for r in read_csv(os.path.join(args.out, name))
+    ]
+    previous = list({(r.algo, r.env_id, r.seed, r.timesteps): r for r in previous_rows}.values())
+    finished = {(r.algo, r.env_id, r.seed) for r in previous if r.timesteps >= TARGETS[r.env_id][0]}
     if args.summarize_only:
-        rows = read_csv(csv_path)
+        rows = previous
     else:
-        # Jobs in priority order: every env's PSMPC first, then the baselines, so a cut-short sweep has them.
+        # Jobs in priority order, so a cut-short sweep has the first ones complete.
+        if args.order == "algo":
+            keys = [(a, e, s) for a in args.algos for e in args.envs for s in args.seeds]
+        else:
+            keys = [(a, e, s) for e in args.envs for a in args.algos for s in args.seeds]
         specs = [
-            RunSpec(algo, env_id, seed, TARGETS[env_id][0], TARGETS[env_id][0] // 2, args.n_eval_episodes)
-            for algo in args.algos
-            for env_id in args.envs
-            for seed in args.seeds
+            RunSpec(algo, env_id, seed, TARGETS[env_id][0], TARGETS[env_id][0] // args.eval_points, args.n_eval_episodes)
+            for algo, env_id, seed in keys
+            if (algo, env_id, seed) not in finished
         ]
+        kept = [r for r in previous if (r.algo, r.env_id, r.seed) in finished]
         os.makedirs(args.out, exist_ok=True)
-        rows = run_many(specs, args.workers, csv_path=csv_path)
+        new_path = os.path.join(args.out, "results_new.csv")
+        rows = kept + run_many(specs, args.workers, csv_path=new_path)
+        write_csv(rows, csv_path)
 
     lines = [summarize(rows), "", "| env | PSMPC target | PSMPC seeds meeting it |", "| --- | --- | --- |"]
     for env_id, (budget, target) in TARGETS.items():

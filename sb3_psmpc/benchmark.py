@@ -124,6 +124,17 @@ PLANNER_CONFIGS = planner_configs()
 DEFAULT_CONFIGS = ["pets-halfcheetah", "pets-halfcheetah-thompson", "yaml-halfcheetah"]
 
 
+def _buffers(ens: ProbabilisticEnsemble) -> tuple[th.Tensor, th.Tensor]:
+    """The input normaliser's mean and std (``get_buffer`` is typed as a tensor, attribute access is not)."""
+    return ens.get_buffer("input_mean"), ens.get_buffer("input_std")
+
+
+def _random_obs(ens: ProbabilisticEnsemble, n: int, obs_dim: int, gen: th.Generator) -> th.Tensor:
+    """Observations drawn from the normaliser's distribution, so that they look like buffer data."""
+    mean, std = _buffers(ens)
+    return th.randn(n, obs_dim, generator=gen) * std[:, :obs_dim] + mean[:, :obs_dim]
+
+
 def make_ensemble(cfg: PlannerConfig, seed: int = 0) -> ProbabilisticEnsemble:
     """A randomly initialised ensemble whose normaliser looks fitted: per-input means and scales of 0.1 to 3.
 
@@ -136,13 +147,14 @@ def make_ensemble(cfg: PlannerConfig, seed: int = 0) -> ProbabilisticEnsemble:
     )
     gen = th.Generator().manual_seed(seed + 1)
     in_dim = cfg.obs_dim + cfg.act_dim
+    input_mean, input_std = _buffers(ens)
     with th.no_grad():
-        ens.input_mean.copy_(0.5 * th.randn(1, in_dim, generator=gen))
-        ens.input_std.copy_(th.exp(th.empty(1, in_dim).uniform_(math.log(0.1), math.log(3.0), generator=gen)))
+        input_mean.copy_(0.5 * th.randn(1, in_dim, generator=gen))
+        input_std.copy_(th.exp(th.empty(1, in_dim).uniform_(math.log(0.1), math.log(3.0), generator=gen)))
         # Actions in [-1, 1] have a std near 0.58 once a buffer is full of uniform exploration.
-        ens.input_mean[:, cfg.obs_dim :] = 0.0
-        ens.input_std[:, cfg.obs_dim :] = 0.58
-        ens.fitted.fill_(True)
+        input_mean[:, cfg.obs_dim :] = 0.0
+        input_std[:, cfg.obs_dim :] = 0.58
+        ens.get_buffer("fitted").fill_(True)
     ens.eval()
     return ens
 
@@ -258,9 +270,7 @@ def _time(fn: Callable[[], object]) -> float:
     return time.perf_counter() - start
 
 
-def build_planner(
-    cfg: PlannerConfig, ens: ProbabilisticEnsemble, dtype: th.dtype, propagation: str | None = None
-) -> Planner:
+def build_planner(cfg: PlannerConfig, ens: ProbabilisticEnsemble, dtype: th.dtype, propagation: str | None = None) -> Planner:
     """The planner of ``cfg`` over ``ens`` with HalfCheetah's reward and bounds ``[-1, 1]``."""
     evaluator = TrajectoryEvaluator(
         ens, half_cheetah_reward, None, cfg.num_particles, propagation or cfg.propagation, dtype=dtype
@@ -279,9 +289,10 @@ def with_realistic_deltas(ens: ProbabilisticEnsemble, scale: float = 0.3, seed: 
     ens = copy.deepcopy(ens)
     gen = th.Generator().manual_seed(seed)
     with th.no_grad():
-        x = th.randn(2000, ens.in_dim, generator=gen) * ens.input_std + ens.input_mean
+        input_mean, input_std = _buffers(ens)
+        x = th.randn(2000, ens.in_dim, generator=gen) * input_std + input_mean
         mean, _ = ens.predict(x[:, : ens.obs_dim], x[:, ens.obs_dim :])
-        factor = scale * ens.input_std[0, : ens.obs_dim] / mean[..., : ens.obs_dim].std(dim=(0, 1)).clamp_min(1e-8)
+        factor = scale * input_std[0, : ens.obs_dim] / mean[..., : ens.obs_dim].std(dim=(0, 1)).clamp_min(1e-8)
         ens.weights[-1][..., : ens.obs_dim] *= factor
         ens.biases[-1][..., : ens.obs_dim] *= factor
     return ens
@@ -297,7 +308,7 @@ def return_accuracy(cfg: PlannerConfig, ens: ProbabilisticEnsemble, dtype: th.dt
     """
     ens = with_realistic_deltas(ens, seed=seed)
     gen = th.Generator().manual_seed(seed)
-    obs = th.randn(1, cfg.obs_dim, generator=gen) * ens.input_std[:, : cfg.obs_dim] + ens.input_mean[:, : cfg.obs_dim]
+    obs = _random_obs(ens, 1, cfg.obs_dim, gen)
     cand = th.rand(1, cfg.population_size, cfg.horizon, cfg.act_dim, generator=gen) * 2 - 1
     members = th.tensor([0]) if cfg.thompson else None
     results = {}
@@ -331,7 +342,7 @@ def bench_planner(
     ens = make_ensemble(cfg, seed)
     planner = build_planner(cfg, ens, dtype)
     gen = th.Generator().manual_seed(seed)
-    obs = th.randn(n_envs, cfg.obs_dim, generator=gen) * ens.input_std[:, : cfg.obs_dim] + ens.input_mean[:, : cfg.obs_dim]
+    obs = _random_obs(ens, n_envs, cfg.obs_dim, gen)
     members = th.arange(n_envs) % cfg.ensemble_size if cfg.thompson else None
     mean = planner.initial_mean(n_envs)
 

@@ -54,6 +54,8 @@ class TrajectoryEvaluator:
     :param num_particles: particles per candidate
     :param propagation: one of :data:`PROPAGATIONS` (``fixed`` is chosen per call by passing members)
     :param dtype: compute dtype of the rollout matmuls (``torch.float32`` or ``torch.bfloat16``)
+    :param frozen_dims: observation dims that the dynamics cannot change (a GoalEnv's desired goal): copied from
+        the state instead of predicted, so the goal does not drift with the model's noise over the horizon
     """
 
     def __init__(
@@ -64,6 +66,7 @@ class TrajectoryEvaluator:
         num_particles: int = 20,
         propagation: str = "tsinf",
         dtype: th.dtype = th.float32,
+        frozen_dims: list[int] | None = None,
     ) -> None:
         if propagation not in PROPAGATIONS:
             raise ValueError(f"propagation must be one of {PROPAGATIONS}, got {propagation!r}")
@@ -80,6 +83,7 @@ class TrajectoryEvaluator:
         self.num_particles = num_particles
         self.propagation = propagation
         self.dtype = dtype
+        self.frozen_dims = list(frozen_dims) if frozen_dims else None
         self.model_evaluations = 0
 
     def _check_reward(self, reward: th.Tensor, rows: int, what: str) -> th.Tensor:
@@ -168,6 +172,8 @@ class TrajectoryEvaluator:
                 std = logvar[..., :obs_dim].mul(0.5).exp_()
                 th.add(state, mean[..., :obs_dim], out=next_state)
                 next_state.addcmul_(std, noise)
+            if self.frozen_dims is not None:
+                next_state[..., self.frozen_dims] = state[..., self.frozen_dims]
             flat_obs, flat_next = state.view(rows, obs_dim), next_state.view(rows, obs_dim)
             if ens.learn_reward:
                 reward = mean[..., obs_dim].reshape(rows)

@@ -57,6 +57,7 @@ class MPCPolicy(BasePolicy):
     :param planning_dtype: ``"float32"`` or ``"bfloat16"`` for the rollout matmuls
     :param model_learning_rate: Adam rate of the ensemble
     :param weight_decay: L2 weight decay of the ensemble
+    :param frozen_obs_dims: observation dims the planner keeps fixed over the horizon (a GoalEnv's desired goal)
     :param actor_kwargs: arguments of the distilled :class:`ActorPolicy` (``net_arch``, ``learning_rate``, ...);
         ``None``: no actor (distillation off)
     """
@@ -85,6 +86,7 @@ class MPCPolicy(BasePolicy):
         model_learning_rate: float = 1e-3,
         weight_decay: float = 5e-5,
         actor_kwargs: dict[str, Any] | None = None,
+        frozen_obs_dims: list[int] | None = None,
     ) -> None:
         super().__init__(observation_space, action_space)
         assert isinstance(observation_space, spaces.Box) and isinstance(action_space, spaces.Box)
@@ -120,8 +122,9 @@ class MPCPolicy(BasePolicy):
         # Bounds move with .to(device) but are not weights: derived from the action space, not saved.
         self.register_buffer("action_low", th.as_tensor(action_space.low, dtype=th.float32), persistent=False)
         self.register_buffer("action_high", th.as_tensor(action_space.high, dtype=th.float32), persistent=False)
+        self.frozen_obs_dims = list(frozen_obs_dims) if frozen_obs_dims else None
         self.evaluator = TrajectoryEvaluator(
-            self.ensemble, reward_fn, termination_fn, num_particles, propagation, _DTYPES[planning_dtype]
+            self.ensemble, reward_fn, termination_fn, num_particles, propagation, _DTYPES[planning_dtype], self.frozen_obs_dims
         )
         self.planner = Planner(
             self.evaluator,
@@ -161,6 +164,7 @@ class MPCPolicy(BasePolicy):
             model_learning_rate=self.model_learning_rate,
             weight_decay=self.weight_decay,
             actor_kwargs=self.actor_kwargs,
+            frozen_obs_dims=self.frozen_obs_dims,
         )
         return data
 

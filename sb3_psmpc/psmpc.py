@@ -300,6 +300,9 @@ class PSMPC(BaseAlgorithm):
         )
         user_kwargs = dict(self.policy_kwargs)
         actor_net_arch = user_kwargs.pop("actor_net_arch", None)
+        if self._goal_layout is not None:
+            goal = self._goal_layout["desired_goal"]
+            policy_kwargs["frozen_obs_dims"] = list(range(goal.start, goal.stop))
         if self.distill:
             policy_kwargs["actor_kwargs"] = dict(learning_rate=self.actor_learning_rate, net_arch=actor_net_arch)
         policy_kwargs.update(user_kwargs)

@@ -47,3 +47,10 @@ def test_psmpc_on_fetch_reach(tiny_kwargs) -> None:
 
     mean, _ = evaluate_policy(model, raw, n_eval_episodes=1)
     assert np.isfinite(mean)
+
+
+def test_desired_goal_is_frozen_in_planning(tiny_kwargs) -> None:
+    model = PSMPC("MlpPolicy", ENV_ID, seed=0, **tiny_kwargs)
+    layout = model._goal_layout
+    goal = layout["desired_goal"]
+    assert model.policy.evaluator.frozen_dims == list(range(goal.start, goal.stop))

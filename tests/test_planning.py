@@ -166,3 +166,12 @@ def test_planner_batches_envs(n_envs: int) -> None:
     shifted = planner.shift(result.next_mean)
     th.testing.assert_close(shifted[:, :-1], result.next_mean[:, 1:])
     th.testing.assert_close(shifted[:, -1], th.zeros(n_envs, 1))
+
+
+def test_frozen_dims_are_not_predicted() -> None:
+    ens = constant_ensemble()  # predicts delta = (1, 0) everywhere
+    x0 = lambda o, a, n: n[:, 0]  # noqa: E731
+    moving = TrajectoryEvaluator(ens, x0, None, 2).evaluate(th.zeros(1, 2), th.zeros(1, 2, 3, 1))
+    frozen = TrajectoryEvaluator(ens, x0, None, 2, frozen_dims=[0]).evaluate(th.zeros(1, 2), th.zeros(1, 2, 3, 1))
+    th.testing.assert_close(moving, th.full((1, 2), 1.0 + 2.0 + 3.0))
+    th.testing.assert_close(frozen, th.zeros(1, 2))

@@ -95,7 +95,8 @@ def test_fixed_member_no_noise_matches_member_alone_per_env() -> None:
 def test_benchmark_planner_entry_point_writes_json(tmp_path: Path) -> None:
     out = tmp_path / "planner.json"
     cmd = [sys.executable, "-m", "sb3_psmpc.benchmark", "planner", "--tiny", "--threads", "1"]
-    proc = subprocess.run(cmd + ["--dtype", "float32", "bfloat16", "--json", str(out)], capture_output=True, text=True, timeout=60)
+    cmd += ["--dtype", "float32", "bfloat16"]
+    proc = subprocess.run(cmd + ["--json", str(out)], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
     assert "% of fp32 roofline" in proc.stdout
     rows = json.loads(out.read_text())["planner"]
