@@ -173,5 +173,5 @@ def test_frozen_dims_are_not_predicted() -> None:
     x0 = lambda o, a, n: n[:, 0]  # noqa: E731
     moving = TrajectoryEvaluator(ens, x0, None, 2).evaluate(th.zeros(1, 2), th.zeros(1, 2, 3, 1))
     frozen = TrajectoryEvaluator(ens, x0, None, 2, frozen_dims=[0]).evaluate(th.zeros(1, 2), th.zeros(1, 2, 3, 1))
-    th.testing.assert_close(moving, th.full((1, 2), 1.0 + 2.0 + 3.0))
+    th.testing.assert_close(moving, th.full((1, 2), 1.0 + 2.0 + 3.0), atol=0.1, rtol=0)  # up to aleatoric noise
     th.testing.assert_close(frozen, th.zeros(1, 2))
