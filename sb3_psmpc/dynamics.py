@@ -14,6 +14,7 @@ from __future__ import annotations
 import copy
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -23,7 +24,7 @@ from torch import nn
 
 __all__ = ["ProbabilisticEnsemble", "FitReport", "PlanningWeights"]
 
-_ACTIVATIONS = {"silu": F.silu, "relu": F.relu, "tanh": th.tanh, "elu": F.elu}
+_ACTIVATIONS: dict[str, Callable[[th.Tensor], th.Tensor]] = {"silu": F.silu, "relu": F.relu, "tanh": th.tanh, "elu": F.elu}
 # In place, for the rollout buffers: no new hidden-sized tensor per layer and step.
 _ACTIVATIONS_INPLACE = {
     "silu": lambda x: F.silu(x, inplace=True),
@@ -80,6 +81,11 @@ class ProbabilisticEnsemble(nn.Module):
     :param init_max_logvar: initial upper soft bound of the log-variance (PETS: 0.5)
     :param init_min_logvar: initial lower soft bound of the log-variance (PETS: -10)
     """
+
+    # Registered as buffers in __init__; declared here so type checkers see tensors, not ``Tensor | Module``.
+    input_mean: th.Tensor
+    input_std: th.Tensor
+    fitted: th.Tensor
 
     def __init__(
         self,

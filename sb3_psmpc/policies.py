@@ -62,6 +62,10 @@ class MPCPolicy(BasePolicy):
         ``None``: no actor (distillation off)
     """
 
+    # Registered as buffers in __init__; declared here so type checkers see tensors, not ``Tensor | Module``.
+    action_low: th.Tensor
+    action_high: th.Tensor
+
     def __init__(
         self,
         observation_space: spaces.Space,
@@ -277,7 +281,8 @@ class MPCPolicy(BasePolicy):
             labels.append(first.cpu().numpy())
         return np.concatenate(labels, axis=0)
 
-    def _predict(self, observation: th.Tensor, deterministic: bool = False) -> th.Tensor:
+    def _predict(self, observation: th.Tensor | dict[str, th.Tensor], deterministic: bool = False) -> th.Tensor:
+        assert isinstance(observation, th.Tensor)
         action, _ = self.plan(observation.cpu().numpy().reshape(-1, self.obs_dim), deterministic=deterministic)
         return th.as_tensor(action)
 
@@ -292,6 +297,7 @@ class MPCPolicy(BasePolicy):
         if isinstance(observation, dict):
             raise ValueError("MPCPolicy takes flat Box observations; wrap Dict observation envs in FlattenObservation")
         obs = np.asarray(observation, dtype=np.float32)
+        assert self.observation_space.shape is not None
         vectorized = obs.ndim == len(self.observation_space.shape) + 1
         obs = obs.reshape(-1, self.obs_dim)
         action, next_state = self.plan(obs, state, episode_start, deterministic)  # type: ignore[arg-type]
@@ -315,6 +321,12 @@ class ActorPolicy(BasePolicy):
     :param learning_rate: Adam rate of :meth:`fit`
     :param log_std_bounds: clamp of the state-dependent log standard deviation
     """
+
+    # Registered as buffers in __init__; declared here so type checkers see tensors, not ``Tensor | Module``.
+    obs_mean: th.Tensor
+    obs_std: th.Tensor
+    action_low: th.Tensor
+    action_high: th.Tensor
 
     def __init__(
         self,

@@ -12,7 +12,7 @@ import sys
 import time
 import warnings
 import zipfile
-from typing import Any, ClassVar, TypeVar
+from typing import Any, ClassVar, TypeVar, cast
 
 import gymnasium as gym
 import numpy as np
@@ -112,6 +112,7 @@ class PSMPC(BaseAlgorithm):
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": MPCPolicy}
     policy: MPCPolicy
+    policy_class: type[MPCPolicy]
     replay_buffer: TransitionBuffer
 
     def __init__(
@@ -367,9 +368,11 @@ class PSMPC(BaseAlgorithm):
         """
         obs = self._current_obs()
         planning = self._actor_episodes_left == 0
+        assert self.action_space.shape is not None
         actions = np.zeros((len(obs), *self.action_space.shape), dtype=np.float32)
         if planning.any():
             assert self._plan_state is not None
+            assert self._last_episode_starts is not None
             sub_state = tuple(part[planning] for part in self._plan_state)
             planned, new_state = self.policy.plan(
                 obs[planning], sub_state, self._last_episode_starts[planning], thompson=self.exploration == "thompson"
@@ -411,8 +414,10 @@ class PSMPC(BaseAlgorithm):
             new_obs_raw = self._vec_normalize_env.get_original_obs()
             rewards_raw = self._vec_normalize_env.get_original_reward()
         else:
-            new_obs_raw, rewards_raw = new_obs, rewards
+            # Observation spaces are checked to be flat Boxes, so the VecEnv returns arrays, never tuples.
+            new_obs_raw, rewards_raw = cast(np.ndarray, new_obs), rewards
         next_obs = np.array(new_obs_raw, dtype=np.float32, copy=True)
+        i: int | np.integer[Any]  # an int here, a numpy integer in the np.flatnonzero loop below
         for i, done in enumerate(dones):
             if done and infos[i].get("terminal_observation") is not None:
                 terminal = infos[i]["terminal_observation"]

@@ -154,6 +154,7 @@ def goal_layout(space: object) -> dict[str, slice]:
     assert isinstance(space, spaces.Dict)
     layout, start = {}, 0
     for key, sub in space.spaces.items():
+        assert sub.shape is not None
         size = int(np.prod(sub.shape))
         layout[key] = slice(start, start + size)
         start += size
