@@ -30,7 +30,7 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_psmpc.buffers import TransitionBuffer
 from sb3_psmpc.policies import ActorPolicy, MPCPolicy, PlanState
-from sb3_psmpc.rewards import GoalEnvReward, get_reward_spec, goal_layout, is_goal_space
+from sb3_psmpc.rewards import GoalEnvReward, get_reward_spec, goal_layout, is_goal_space, resolve_reward_fn
 
 __all__ = ["PSMPC", "MPC"]
 
@@ -86,7 +86,8 @@ class PSMPC(BaseAlgorithm):
     :param model_loss: ``"nll"`` (Eq. 5) or ``"mse"`` (Eq. 2)
     :param bootstrap: train each member on its own bootstrap resample
     :param buffer_size: transitions kept (per env)
-    :param reward_fn: batched torch ``(obs, action, next_obs) -> (N,)``; defaults to the known reward of the env id
+    :param reward_fn: batched torch ``(obs, action, next_obs) -> (N,)``, or the name of one in
+        ``sb3_psmpc.rewards.PLANNING_REWARDS``; defaults to the known reward of the env id
     :param termination_fn: batched torch ``(obs, action, next_obs) -> (N,) bool``; defaults to the env id's
     :param learn_reward: make the ensemble predict the reward; ``None``: only when no reward function is known
     :param planning_dtype: ``"float32"`` or ``"bfloat16"`` for the planner's matmuls
@@ -244,7 +245,8 @@ class PSMPC(BaseAlgorithm):
     # ------------------------------------------------------------------ set-up
     def _resolve_rewards(self) -> tuple[Any, Any, bool]:
         spec = get_reward_spec(self.env_id)
-        reward_fn = self.reward_fn if self.reward_fn is not None else (spec.reward_fn if spec else self._goal_reward_fn)
+        user_reward_fn = resolve_reward_fn(self.reward_fn)
+        reward_fn = user_reward_fn if user_reward_fn is not None else (spec.reward_fn if spec else self._goal_reward_fn)
         termination_fn = self.termination_fn if self.termination_fn is not None else (spec.termination_fn if spec else None)
         learn_reward = self.learn_reward if self.learn_reward is not None else reward_fn is None
         if learn_reward and self.learn_reward is None:
@@ -277,7 +279,7 @@ class PSMPC(BaseAlgorithm):
         self.set_random_seed(self.seed)
         reward_fn, termination_fn, learn_reward = self._resolve_rewards()
         if self.reward_fn is not None:
-            self._check_reward_fn(self.reward_fn, "reward_fn")
+            self._check_reward_fn(resolve_reward_fn(self.reward_fn), "reward_fn")
         if self.termination_fn is not None:
             self._check_reward_fn(self.termination_fn, "termination_fn")
         self.replay_buffer = TransitionBuffer(

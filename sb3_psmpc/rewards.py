@@ -18,7 +18,17 @@ from dataclasses import dataclass
 import numpy as np
 import torch as th
 
-__all__ = ["RewardSpec", "REWARD_SPECS", "get_reward_spec", "register_reward", "is_goal_space", "goal_layout", "GoalEnvReward"]
+__all__ = [
+    "RewardSpec",
+    "REWARD_SPECS",
+    "PLANNING_REWARDS",
+    "get_reward_spec",
+    "register_reward",
+    "resolve_reward_fn",
+    "is_goal_space",
+    "goal_layout",
+    "GoalEnvReward",
+]
 
 TransitionFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
 
@@ -56,6 +66,17 @@ def inverted_pendulum_termination(obs: th.Tensor, action: th.Tensor, next_obs: t
 
 def inverted_pendulum_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
     return (~inverted_pendulum_termination(obs, action, next_obs)).float()
+
+
+def inverted_pendulum_centered_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+    """A *planning* reward for InvertedPendulum-v5: the env's reward minus ``0.1 x_cart^2``.
+
+    The env pays 1 per upright step whatever the cart does, so every candidate that keeps the pole up within the
+    horizon ties, and the plan wanders: measured here (seed 0, YAML config), the cart drifted onto its rail at
+    x = 1 and the pole fell after 71-183 steps although the model was accurate. The small centring term breaks
+    the ties and costs less over the horizon than one fallen step. Evaluation still uses the env's reward.
+    """
+    return inverted_pendulum_reward(obs, action, next_obs) - 0.1 * next_obs[:, 0] ** 2
 
 
 def reacher_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
@@ -119,6 +140,19 @@ REWARD_SPECS: dict[str, RewardSpec] = {
     "Walker2d-v5": RewardSpec(walker_reward, walker_termination, _LOCOMOTION_NOTE),
     "Swimmer-v5": RewardSpec(swimmer_reward, None, _LOCOMOTION_NOTE),
 }
+
+
+#: Planning rewards that differ from the env's own on purpose (named in YAML as ``reward_fn: <name>``).
+PLANNING_REWARDS: dict[str, TransitionFn] = {"inverted_pendulum_centered": inverted_pendulum_centered_reward}
+
+
+def resolve_reward_fn(reward_fn: TransitionFn | str | None) -> TransitionFn | None:
+    """A callable as given, or the planning reward named by a string (see :data:`PLANNING_REWARDS`)."""
+    if reward_fn is None or callable(reward_fn):
+        return reward_fn
+    if reward_fn not in PLANNING_REWARDS:
+        raise ValueError(f"Unknown reward_fn name {reward_fn!r}; known names: {sorted(PLANNING_REWARDS)}")
+    return PLANNING_REWARDS[reward_fn]
 
 
 def register_reward(env_id: str, reward_fn: TransitionFn, termination_fn: TransitionFn | None = None, note: str = "") -> None:

@@ -9,14 +9,46 @@ import pytest
 
 from sb3_psmpc.compare import RunSpec, main, read_csv, run_many, summarize
 
-TINY = {"horizon": 4, "population_size": 16, "num_elites": 4, "cem_iterations": 1, "model_epochs": 2,
-        "learning_starts": 20, "ensemble_size": 2, "num_particles": 2, "policy_kwargs": {"net_arch": [16]}}
+TINY = {
+    "horizon": 4,
+    "population_size": 16,
+    "num_elites": 4,
+    "cem_iterations": 1,
+    "model_epochs": 2,
+    "learning_starts": 20,
+    "ensemble_size": 2,
+    "num_particles": 2,
+    "policy_kwargs": {"net_arch": [16]},
+}
 
 
 def test_harness_writes_csv_summary_and_plot(tmp_path) -> None:
     out = tmp_path / "cmp"
-    main(["--algos", "psmpc", "mpc", "sac", "psmpc-actor", "--envs", "Pendulum-v1", "--seeds", "0", "--budget", "60",
-          "--eval-freq", "30", "--n-eval-episodes", "1", "--workers", "1", "--overrides", json.dumps(TINY), "--out", str(out)])
+    main(
+        [
+            "--algos",
+            "psmpc",
+            "mpc",
+            "sac",
+            "psmpc-actor",
+            "--envs",
+            "Pendulum-v1",
+            "--seeds",
+            "0",
+            "--budget",
+            "60",
+            "--eval-freq",
+            "30",
+            "--n-eval-episodes",
+            "1",
+            "--workers",
+            "1",
+            "--overrides",
+            json.dumps(TINY),
+            "--out",
+            str(out),
+        ]
+    )
     rows = read_csv(str(out / "results.csv"))
     algos = {r.algo for r in rows}
     assert algos == {"psmpc", "mpc", "sac", "psmpc-actor", "psmpc-actor/planner"}

@@ -79,3 +79,27 @@ def test_mountain_car_goal_bonus() -> None:
 def test_unknown_env_has_no_spec() -> None:
     assert get_reward_spec("NoSuchEnv-v0") is None
     assert get_reward_spec(None) is None
+
+
+def test_planning_reward_by_name() -> None:
+    from sb3_psmpc import PSMPC
+    from sb3_psmpc.rewards import inverted_pendulum_centered_reward, inverted_pendulum_reward, resolve_reward_fn
+
+    assert resolve_reward_fn("inverted_pendulum_centered") is inverted_pendulum_centered_reward
+    obs = th.tensor([[0.5, 0.0, 0.0, 0.0], [0.0, 0.3, 0.0, 0.0]])
+    act = th.zeros(2, 1)
+    shaped = inverted_pendulum_centered_reward(obs, act, obs)
+    np.testing.assert_allclose(shaped.numpy(), inverted_pendulum_reward(obs, act, obs).numpy() - [0.025, 0.0], rtol=1e-6)
+    model = PSMPC(
+        "MlpPolicy",
+        "InvertedPendulum-v5",
+        reward_fn="inverted_pendulum_centered",
+        ensemble_size=1,
+        num_particles=1,
+        population_size=8,
+        num_elites=2,
+    )
+    assert model.policy.reward_fn is inverted_pendulum_centered_reward
+    assert model.policy.termination_fn is not None  # the env's termination still applies
+    with pytest.raises(ValueError, match="Unknown reward_fn name"):
+        PSMPC("MlpPolicy", "InvertedPendulum-v5", reward_fn="no-such-reward")

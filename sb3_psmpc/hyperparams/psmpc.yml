@@ -34,6 +34,8 @@ MountainCarContinuous-v0:
 InvertedPendulum-v5:
   n_timesteps: 3000
   policy: MlpPolicy
+  # The env's reward is flat (1 per upright step): plan with a small cart-centring term (see rewards.py).
+  reward_fn: inverted_pendulum_centered
   horizon: 15
   population_size: 200
   num_elites: 20
