@@ -134,3 +134,15 @@ def test_onnx_export_matches_torch(distilled, tmp_path) -> None:
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     assert module.export_onnx(distilled.actor, str(tmp_path / "actor.onnx")) < 1e-5
+
+
+def test_actor_eval_callback_logs_actor_return(tmp_path) -> None:
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from sb3_psmpc import ActorEvalCallback
+
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, distill=True, actor_epochs=2, label_states_per_iter=4, **TINY)
+    callback = ActorEvalCallback(make_vec_env("Pendulum-v1", seed=5), n_eval_episodes=1, eval_freq=210, verbose=0)
+    model.learn(420, callback=callback)
+    assert [steps for steps, _ in callback.actor_results] == [210, 420]
+    assert all(np.isfinite(mean) for _, mean in callback.actor_results)

@@ -1,0 +1,42 @@
+"""Callbacks for PSMPC runs."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.callbacks import EvalCallback
+from stable_baselines3.common.evaluation import evaluate_policy
+
+__all__ = ["ActorEvalCallback"]
+
+
+class ActorEvalCallback(EvalCallback):
+    """SB3's ``EvalCallback`` that also evaluates the distilled actor of a ``PSMPC(distill=True)`` model.
+
+    At each evaluation the actor alone (``model.actor``) plays the same number of deterministic episodes on the
+    eval env; its mean return is logged as ``eval/actor_mean_reward`` beside SB3's ``eval/mean_reward`` (the
+    planner's, or whatever ``model.act_with`` selects) and kept in :attr:`actor_results`.
+
+    Takes the arguments of :class:`~stable_baselines3.common.callbacks.EvalCallback`.
+    """
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.actor_results: list[tuple[int, float]] = []
+
+    def _on_step(self) -> bool:
+        actor = getattr(self.model, "actor", None)
+        if actor is not None and self.eval_freq > 0 and self.n_calls % self.eval_freq == 0:
+            returns, _ = evaluate_policy(
+                actor,
+                self.eval_env,
+                n_eval_episodes=self.n_eval_episodes,
+                deterministic=self.deterministic,
+                return_episode_rewards=True,
+            )
+            mean = float(np.mean(returns))
+            self.actor_results.append((self.num_timesteps, mean))
+            # Recorded before the parent's evaluation, whose logger.dump() then writes both.
+            self.logger.record("eval/actor_mean_reward", mean)
+        return super()._on_step()
