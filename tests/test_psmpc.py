@@ -224,3 +224,13 @@ def test_class_defaults_are_pets() -> None:
     assert (model.ensemble_size, model.horizon, model.population_size, model.num_elites) == (5, 30, 500, 50)
     assert (model.cem_iterations, model.num_particles) == (5, 20)
     assert model.policy.net_arch == [200, 200, 200, 200] and model.policy.activation == "silu"
+
+
+def test_psmpc_on_our_arm_env_uses_exact_fk_reward(tiny_kwargs) -> None:
+    import sb3_psmpc.envs  # noqa: F401
+    from sb3_psmpc.envs import arm_reward
+
+    model = PSMPC("MlpPolicy", "sb3_psmpc/Arm7DoFReach-v0", seed=0, **tiny_kwargs)
+    assert model.policy.reward_fn is arm_reward and not model.policy.learn_reward
+    model.learn(160)
+    assert model.replay_buffer.num_transitions() == 160 and model._n_updates == 2
