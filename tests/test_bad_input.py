@@ -88,23 +88,24 @@ def test_truncated_save_file(saved_model) -> None:
         PSMPC.load(saved_model)
 
 
+def rewrite_zip(src_path, dst_path, edit) -> None:
+    """Copy a save file, passing each member's bytes through ``edit(name, payload)``; ``None`` drops the member."""
+    with zipfile.ZipFile(src_path) as src, zipfile.ZipFile(dst_path, "w") as dst:
+        for item in src.infolist():
+            payload = edit(item.filename, src.read(item.filename))
+            if payload is not None:
+                dst.writestr(item, payload)
+
+
 def test_corrupt_weights_in_save_file(saved_model, tmp_path) -> None:
     broken = tmp_path / "broken.zip"
-    with zipfile.ZipFile(saved_model) as src, zipfile.ZipFile(broken, "w") as dst:
-        for item in src.infolist():
-            payload = src.read(item.filename)
-            if item.filename == "policy.pth":
-                payload = payload[: len(payload) // 3]
-            dst.writestr(item, payload)
+    rewrite_zip(saved_model, broken, lambda name, data: data[: len(data) // 3] if name == "policy.pth" else data)
     with pytest.raises(ValueError, match="truncated or corrupt"):
         PSMPC.load(broken)
 
 
 def test_missing_weights_in_save_file(saved_model, tmp_path) -> None:
     broken = tmp_path / "no_weights.zip"
-    with zipfile.ZipFile(saved_model) as src, zipfile.ZipFile(broken, "w") as dst:
-        for item in src.infolist():
-            if item.filename != "policy.pth":
-                dst.writestr(item, src.read(item.filename))
+    rewrite_zip(saved_model, broken, lambda name, data: None if name == "policy.pth" else data)
     with pytest.raises(ValueError, match="truncated or corrupt"):
         PSMPC.load(broken)
