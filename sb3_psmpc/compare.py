@@ -52,6 +52,9 @@ class RunSpec:
     :param eval_freq: env steps between evaluations (the budget itself is always evaluated)
     :param n_eval_episodes: deterministic episodes per evaluation
     :param overrides: constructor kwargs replacing the YAML's (PSMPC/MPC) or SB3's defaults (SAC)
+    :param log_dir: TensorBoard logs and the final saved model go here
+    :param progress_csv: each evaluation is appended to this CSV as soon as it is made, so a run that is cut
+        short (hours-long HalfCheetah runs) keeps what it measured
     """
 
     algo: str
@@ -62,6 +65,7 @@ class RunSpec:
     n_eval_episodes: int = 10
     overrides: dict[str, Any] = field(default_factory=dict)
     log_dir: str | None = None
+    progress_csv: str | None = None
 
 
 @dataclass
@@ -131,6 +135,8 @@ class TimedEvalCallback(BaseCallback):
             )
         )
         self.logger.record(log_key, float(np.mean(returns)))
+        if self.spec.progress_csv:
+            _append_csv(self.rows[-1], self.spec.progress_csv)
 
     def evaluate(self) -> None:
         began = time.perf_counter()
@@ -223,6 +229,16 @@ def write_csv(rows: Sequence[EvalRow], path: str) -> None:
         writer.writeheader()
         for row in rows:
             writer.writerow(asdict(row))
+
+
+def _append_csv(row: EvalRow, path: str) -> None:
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    new_file = not os.path.exists(path)
+    with open(path, "a", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(EvalRow.__dataclass_fields__))
+        if new_file:
+            writer.writeheader()
+        writer.writerow(asdict(row))
 
 
 def read_csv(path: str) -> list[EvalRow]:
@@ -321,7 +337,19 @@ def main(argv: Sequence[str] | None = None) -> None:
         for algo in args.algos:
             for seed in args.seeds:
                 overrides = args.overrides if algo != "sac" else {}
-                specs.append(RunSpec(algo, env_id, seed, budget, eval_freq, args.n_eval_episodes, overrides, args.log_dir))
+                specs.append(
+                    RunSpec(
+                        algo,
+                        env_id,
+                        seed,
+                        budget,
+                        eval_freq,
+                        args.n_eval_episodes,
+                        overrides,
+                        args.log_dir,
+                        progress_csv=os.path.join(args.out, "progress.csv"),
+                    )
+                )
     os.makedirs(args.out, exist_ok=True)
     rows = run_many(specs, args.workers, csv_path=os.path.join(args.out, "results.csv"), ray_address=args.ray_address)
     table = summarize(rows)

@@ -401,6 +401,62 @@ class ActorPolicy(BasePolicy):
     def _predict(self, observation: th.Tensor, deterministic: bool = False) -> th.Tensor:  # type: ignore[override]
         return self(observation.float().reshape(observation.shape[0], -1), deterministic)
 
+    def predict(  # type: ignore[override]
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        """SB3's ``predict``; deterministic actions on CPU take a NumPy path of the same float32 arithmetic.
+
+        Acting without planning is the point of the actor (a robot's computer), and SB3's generic ``predict``
+        spends ~10x the MLP's own time on tensor conversion and checks for one observation. The weights are
+        copied to NumPy once and again only after they change (``fit``, ``load_state_dict``).
+        """
+        obs_shape = self.observation_space.shape
+        if (
+            deterministic
+            and self.device.type == "cpu"
+            and isinstance(observation, np.ndarray)
+            and obs_shape is not None
+            and (observation.shape == obs_shape or observation.shape[1:] == obs_shape)
+        ):
+            return self._numpy_action(observation), state
+        return super().predict(observation, state, episode_start, deterministic)
+
+    def _numpy_weights(self) -> list[np.ndarray]:
+        tensors = [*self.parameters(), self.obs_mean, self.obs_std, self.action_low, self.action_high]
+        versions = tuple(t._version for t in tensors)
+        if getattr(self, "_numpy_cache_versions", None) != versions:
+            linears = [m for m in self.body if isinstance(m, th.nn.Linear)] + [self.head]
+            weights = []
+            for linear in linears:
+                weights += [linear.weight.detach().numpy().T.copy(), linear.bias.detach().numpy().copy()]
+            # Only the mean half of the head is needed for deterministic actions.
+            weights[-2], weights[-1] = weights[-2][:, : self.action_dim].copy(), weights[-1][: self.action_dim].copy()
+            extras = [self.obs_mean, self.obs_std, self.action_low, self.action_high]
+            self._numpy_cache = weights + [t.detach().numpy().copy() for t in extras]
+            self._numpy_cache_versions = versions
+        return self._numpy_cache
+
+    def _numpy_action(self, observation: np.ndarray) -> np.ndarray:
+        *weights, obs_mean, obs_std, low, high = self._numpy_weights()
+        hidden = (observation.reshape(-1, obs_mean.shape[0]).astype(np.float32) - obs_mean) / obs_std
+        for layer in range(0, len(weights) - 2, 2):
+            hidden = hidden @ weights[layer] + weights[layer + 1]
+            if self.activation == "relu":
+                np.maximum(hidden, 0.0, out=hidden)
+            elif self.activation == "tanh":
+                np.tanh(hidden, out=hidden)
+            elif self.activation == "silu":
+                hidden = hidden / (1.0 + np.exp(-hidden))
+            else:  # elu
+                hidden = np.where(hidden > 0, hidden, np.expm1(np.minimum(hidden, 0.0)))
+        unit = np.clip(np.tanh(hidden @ weights[-2] + weights[-1]), -1.0, 1.0)
+        action = (low + (unit + 1.0) * (high - low) / 2.0).astype(np.float32)
+        return action[0] if observation.shape == self.observation_space.shape else action
+
     def fit(self, states: np.ndarray, labels: np.ndarray, epochs: int = 20, batch_size: int = 256) -> float:
         """Maximum likelihood of the planner's actions (Eq. 7): minimise their mean NLL; returns the last epoch's.
 

@@ -50,6 +50,29 @@ def test_actor_saves_and_loads_alone(tmp_path) -> None:
     th.testing.assert_close(loaded.obs_std, actor.obs_std)
 
 
+@pytest.mark.parametrize("activation", ["relu", "silu", "tanh", "elu"])
+def test_actor_numpy_predict_matches_torch_and_follows_training(activation: str) -> None:
+    actor = ActorPolicy(OBS, ACT, net_arch=[32, 16], activation=activation)
+    rng = np.random.default_rng(2)
+    states = rng.uniform(-2, 2, size=(64, 3)).astype(np.float32)
+
+    def torch_actions(x: np.ndarray) -> np.ndarray:
+        with th.no_grad():
+            return actor(th.as_tensor(x), deterministic=True).numpy()
+
+    before, _ = actor.predict(states, deterministic=True)
+    np.testing.assert_allclose(before, torch_actions(states), atol=1e-5)
+    single, _ = actor.predict(states[0], deterministic=True)
+    assert single.shape == ACT.shape
+    np.testing.assert_allclose(single, before[0], atol=1e-6)
+    actor.fit(states, known_controller(states), epochs=3)  # new weights and normaliser: the NumPy copy must follow
+    after, _ = actor.predict(states, deterministic=True)
+    assert np.abs(after - before).max() > 1e-3
+    np.testing.assert_allclose(after, torch_actions(states), atol=1e-5)
+    with pytest.raises(ValueError, match="observation"):
+        actor.predict(np.zeros(4, np.float32), deterministic=True)  # wrong shape: SB3's own check still applies
+
+
 @pytest.fixture(scope="module")
 def distilled():
     model = PSMPC(

@@ -134,3 +134,20 @@ Swimmer-v5:
   batch_size: 256
   policy_kwargs:
     net_arch: [200, 200, 200]
+
+sb3_psmpc/Arm7DoFReach-v0:
+  n_timesteps: 15000
+  policy: MlpPolicy
+  horizon: 15
+  population_size: 200
+  num_elites: 20
+  cem_iterations: 3
+  num_particles: 5
+  learning_starts: 300
+  train_freq: 1
+  model_epochs: 40
+  batch_size: 256
+  policy_kwargs:
+    net_arch: [200, 200, 200]
+    # The goal (obs 0-2) is constant within an episode: the planner copies it instead of predicting it.
+    frozen_obs_dims: [0, 1, 2]
