@@ -3,7 +3,7 @@
     python benchmarks/distill.py --envs Pendulum-v1 InvertedPendulum-v5 Reacher-v5 --seeds 0 1 2 --out results/distill
 
 Each run is PSMPC with ``distill=True`` and the env's YAML config at the sample-efficiency budget; every
-``budget/4`` steps both the planner and the actor are evaluated on 10 deterministic episodes (same harness as
+``budget / --eval-points`` steps both the planner and the actor are evaluated on 10 deterministic episodes (same harness as
 ``benchmarks/sample_efficiency.py``). Then the action latency of each (one observation, CPU, median of 1,000
 actor calls and of 20 planner calls) is measured on the final model in the same process, and printed as a ratio.
 Writes ``results.csv``, ``latency.csv``, ``summary.md`` and ``planner_vs_actor.png``.
@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import os
 import sys
 import time
@@ -82,6 +83,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--n-eval-episodes", type=int, default=10)
     parser.add_argument("--budget", type=int, default=None, help="override every env's budget (smoke runs)")
+    parser.add_argument("--eval-points", type=int, default=2, help="evaluations per run, the last at the budget")
+    parser.add_argument(
+        "--overrides", type=json.loads, default={}, help='JSON kwargs for PSMPC, e.g. \'{"relabel": "executed+member"}\''
+    )
     parser.add_argument("--out", default="results/distill")
     args = parser.parse_args(argv)
 
@@ -97,9 +102,11 @@ def main(argv: list[str] | None = None) -> None:
                     env_id,
                     seed,
                     budget,
-                    max(budget // 4, 1),
+                    max(budget // args.eval_points, 1),
                     args.n_eval_episodes,
+                    dict(args.overrides),
                     log_dir=os.path.join(args.out, "models"),
+                    progress_csv=os.path.join(args.out, "progress.csv"),
                 )
             )
     run_many(specs, args.workers, csv_path=csv_path)

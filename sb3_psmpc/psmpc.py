@@ -36,6 +36,7 @@ __all__ = ["PSMPC", "MPC"]
 
 SelfPSMPC = TypeVar("SelfPSMPC", bound="PSMPC")
 EXPLORATIONS = ("thompson", "none")
+RELABEL_MODES = ("ensemble-mean", "member", "executed", "executed+ensemble-mean", "executed+member")
 
 
 def _env_id(env: GymEnv | str | None) -> str | None:
@@ -100,7 +101,11 @@ class PSMPC(BaseAlgorithm):
     :param label_states_per_iter: states of D' labelled by the planner per iteration (``relabel`` != ``"executed"``)
     :param relabel: label of a state: ``"ensemble-mean"`` (the paper's ``1/M sum_j P_j(x)``: M plans per state),
         ``"member"`` (one random member's plan: 1/M of that cost), or ``"executed"`` (the action the planner took
-        there: free, but only at states the planner visited)
+        there: free, but only at states the planner visited). ``"executed+ensemble-mean"`` and
+        ``"executed+member"`` use both: every executed planner action, plus ``label_states_per_iter`` states of D'
+        (which also holds the actor's states, DAgger-style) labelled by the planner. Under Thompson sampling an
+        executed action comes from a uniformly drawn member, so the actor's Gaussian mean, fitted by likelihood,
+        tends to ``1/M sum_j P_j(x)`` on those states too.
     :param policy_kwargs: extra arguments of the policy (``net_arch``, ``activation``, ``optimizer_kwargs``,
         ``actor_net_arch``, ...)
     :param stats_window_size: episodes averaged for the rollout logs
@@ -213,8 +218,8 @@ class PSMPC(BaseAlgorithm):
         self.termination_fn = termination_fn
         self.learn_reward = learn_reward
         self.planning_dtype = planning_dtype
-        if relabel not in ("ensemble-mean", "member", "executed"):
-            raise ValueError(f"relabel must be 'ensemble-mean', 'member' or 'executed', got {relabel!r}")
+        if relabel not in RELABEL_MODES:
+            raise ValueError(f"relabel must be one of {RELABEL_MODES}, got {relabel!r}")
         self.distill = distill
         self.actor_episodes_per_iter = actor_episodes_per_iter
         self.actor_epochs = actor_epochs
@@ -382,7 +387,7 @@ class PSMPC(BaseAlgorithm):
             for part, new_part in zip(self._plan_state, new_state):
                 part[planning] = new_part
             actions[planning] = planned
-            if self.distill and self.relabel == "executed":
+            if self.distill and self.relabel.startswith("executed"):
                 self._distill_states.append(obs[planning])
                 self._distill_labels.append(planned)
         if (~planning).any():
@@ -486,20 +491,20 @@ class PSMPC(BaseAlgorithm):
 
         ``relabel="ensemble-mean"``/``"member"``: ``label_states_per_iter`` states drawn from the buffer (which
         holds the states of MPC and actor episodes, DAgger-style) are labelled by the current planner and added
-        to the aggregated data set. ``"executed"``: the planner's executed actions at the states it visited.
+        to the aggregated data set. ``"executed"``: the planner's executed actions at the states it visited
+        (collected while acting); ``"executed+..."``: both.
         """
         assert self.policy.actor is not None
-        if self.relabel == "executed":
-            if not self._distill_states:
-                return
-        else:
+        if self.relabel != "executed" and self.label_states_per_iter > 0:
             rng = np.random.default_rng(np.random.randint(2**31 - 1))
             states = self.replay_buffer.sample_states(self.label_states_per_iter, rng)
             began = time.perf_counter()
-            labels = self.policy.label_states(states, self.relabel)
+            labels = self.policy.label_states(states, self.relabel.removeprefix("executed+"))
             self.logger.record("time/label_time_per_state", (time.perf_counter() - began) / len(states))
             self._distill_states.append(states)
             self._distill_labels.append(labels)
+        if not self._distill_states:
+            return
         dataset_states = np.concatenate(self._distill_states)
         dataset_labels = np.concatenate(self._distill_labels)
         nll = self.policy.actor.fit(dataset_states, dataset_labels, self.actor_epochs, self.actor_batch_size)

@@ -148,6 +148,23 @@ def test_label_modes(distilled) -> None:
         distilled.policy.label_states(states, "executed")
 
 
+def test_executed_plus_member_labels_both_sources(tiny_kwargs) -> None:
+    distill_kwargs = dict(distill=True, relabel="executed+member", label_states_per_iter=4, actor_epochs=2)
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=4, **distill_kwargs, **tiny_kwargs)
+    model.learn(650)  # 50 random steps, then MPC / actor episodes of 200 steps
+    sizes = [len(states) for states in model._distill_states]
+    executed = [i for i, n in enumerate(sizes) if n == 1]  # one executed planner action per step (n_envs=1)
+    labelled = [i for i, n in enumerate(sizes) if n == 4]  # label_states_per_iter per actor fit
+    assert len(executed) >= 200 and len(labelled) >= 2 and len(executed) + len(labelled) == len(sizes)
+    data = model.replay_buffer.all_transitions()
+    pairs = {(tuple(o), tuple(a)) for o, a in zip(data.obs.round(5), data.actions.round(5))}
+    for i in executed[:50]:  # each executed label is the action stored for that state
+        state, label = model._distill_states[i][0], model._distill_labels[i][0]
+        assert (tuple(state.round(5)), tuple(label.round(5))) in pairs
+    with pytest.raises(ValueError, match="relabel"):
+        PSMPC("MlpPolicy", "Pendulum-v1", distill=True, relabel="executed+bogus")
+
+
 def test_onnx_export_matches_torch(distilled, tmp_path) -> None:
     import importlib.util
     import pathlib

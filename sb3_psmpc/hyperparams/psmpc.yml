@@ -52,8 +52,10 @@ Reacher-v5:
   n_timesteps: 5000
   policy: MlpPolicy
   horizon: 15
-  population_size: 200
-  num_elites: 20
+  # Population, not the model, limited Reacher: the same 2.5k-step model scored -6.3 with 200/20 and -4.5 with
+  # 400/40 candidates/elites (docs/benchmarks.md).
+  population_size: 400
+  num_elites: 40
   cem_iterations: 3
   num_particles: 5
   learning_starts: 250

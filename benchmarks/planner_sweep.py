@@ -1,0 +1,87 @@
+"""Is the planner or the model the limit? One trained model, evaluated under several optimizer settings.
+
+    python benchmarks/planner_sweep.py --env Reacher-v5 --train-steps 2500 --seed 0 \
+        --train-overrides '{"population_size": 200, "num_elites": 20}' \
+        --configs cem:200:20:3 cem:400:40:5 icem:200:20:3 icem:400:40:5 cem:200:20:5 cem:400:40:3 cem:300:30:4
+
+Trains PSMPC with the env's YAML config for ``--train-steps`` (or loads ``--model``), then, for each
+``optimizer:population:elites:iterations``, runs ``--episodes`` deterministic episodes on an env seeded
+``seed + 1000`` (the same episodes for every config) and prints the mean return, its ``reward_*`` parts from the
+env's info (Reacher: distance and control), and the planning time per step.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+
+import sb3_psmpc.envs  # noqa: F401  (our env ids)
+from sb3_psmpc import PSMPC, load_hyperparams
+from sb3_psmpc.planning import make_optimizer
+
+
+def evaluate(model: PSMPC, env: gym.Env, episodes: int, seed: int) -> dict[str, float]:
+    env.reset(seed=seed)
+    totals: dict[str, list[float]] = {"return": []}
+    steps, began = 0, time.perf_counter()
+    for _ in range(episodes):
+        obs, _ = env.reset()
+        state, start, done = None, True, False
+        sums: dict[str, float] = {"return": 0.0}
+        while not done:
+            action, state = model.predict(obs, state=state, episode_start=np.array([start]), deterministic=True)
+            obs, reward, terminated, truncated, info = env.step(action)
+            start, done, steps = False, terminated or truncated, steps + 1
+            sums["return"] += float(reward)
+            for key, value in info.items():
+                if key.startswith("reward_"):
+                    sums[key] = sums.get(key, 0.0) + float(value)
+        for key, value in sums.items():
+            totals.setdefault(key, []).append(value)
+    result = {key: float(np.mean(values)) for key, values in totals.items()}
+    result["ms_per_step"] = 1e3 * (time.perf_counter() - began) / steps
+    return result
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", default="Reacher-v5")
+    parser.add_argument("--train-steps", type=int, default=2500)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--train-overrides", type=json.loads, default={}, help="JSON kwargs replacing the YAML's in training")
+    parser.add_argument("--model", default=None, help="a saved PSMPC model to evaluate instead of training one")
+    parser.add_argument("--configs", nargs="+", default=["cem:200:20:3", "cem:400:40:5"])
+    parser.add_argument("--episodes", type=int, default=10)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--out", default="results/planner_sweep")
+    args = parser.parse_args(argv)
+    th.set_num_threads(args.threads)
+    os.makedirs(args.out, exist_ok=True)
+    path = args.model or os.path.join(args.out, f"{args.env.replace('/', '_')}_s{args.seed}_{args.train_steps}")
+    if args.model is None and not os.path.exists(path + ".zip"):
+        model = PSMPC("MlpPolicy", args.env, seed=args.seed, **{**load_hyperparams(args.env), **args.train_overrides})
+        model.learn(args.train_steps)
+        model.save(path)
+    model = PSMPC.load(path, device="cpu")
+    env = gym.make(args.env)
+    print("| optimizer | population | elites | iterations | return | parts | ms/step |\n|---|---|---|---|---|---|---|")
+    for config in args.configs:
+        name, population, elites, iterations = config.split(":")
+        model.policy.planner.optimizer = make_optimizer(name, int(population), int(elites), int(iterations))
+        result = evaluate(model, env, args.episodes, args.seed + 1000)
+        parts = ", ".join(f"{k.removeprefix('reward_')} {v:.2f}" for k, v in result.items() if k.startswith("reward_"))
+        print(
+            f"| {name} | {population} | {elites} | {iterations} | {result['return']:.2f} | {parts} | "
+            f"{result['ms_per_step']:.0f} |",
+            flush=True,
+        )
+
+
+if __name__ == "__main__":
+    main()
