@@ -58,6 +58,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--model", default=None, help="a saved PSMPC model to evaluate instead of training one")
     parser.add_argument("--configs", nargs="+", default=["cem:200:20:3", "cem:400:40:5"])
     parser.add_argument("--episodes", type=int, default=10)
+    parser.add_argument("--max-episode-steps", type=int, default=None, help="shorter evaluation episodes (cheap checks)")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--out", default="results/planner_sweep")
     args = parser.parse_args(argv)
@@ -69,7 +70,7 @@ def main(argv: list[str] | None = None) -> None:
         model.learn(args.train_steps)
         model.save(path)
     model = PSMPC.load(path, device="cpu")
-    env = gym.make(args.env)
+    env = gym.make(args.env, max_episode_steps=args.max_episode_steps) if args.max_episode_steps else gym.make(args.env)
     print("| optimizer | population | elites | iterations | return | parts | ms/step |\n|---|---|---|---|---|---|---|")
     for config in args.configs:
         name, population, elites, iterations = config.split(":")

@@ -11,6 +11,7 @@ Writes ``results.csv`` (every evaluation), ``summary.md`` (final returns, target
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 
@@ -32,6 +33,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--n-eval-episodes", type=int, default=10)
+    parser.add_argument(
+        "--overrides", type=json.loads, default={}, help='JSON kwargs for PSMPC/MPC, e.g. \'{"optimizer": "icem"}\''
+    )
     parser.add_argument("--out", default="results/sample_efficiency")
     parser.add_argument("--summarize-only", action="store_true", help="rebuild summary.md and the plot from results.csv")
     parser.add_argument(
@@ -64,7 +68,16 @@ def main(argv: list[str] | None = None) -> None:
         else:
             keys = [(a, e, s) for e in args.envs for a in args.algos for s in args.seeds]
         specs = [
-            RunSpec(algo, env_id, seed, TARGETS[env_id][0], TARGETS[env_id][0] // args.eval_points, args.n_eval_episodes)
+            RunSpec(
+                algo,
+                env_id,
+                seed,
+                TARGETS[env_id][0],
+                TARGETS[env_id][0] // args.eval_points,
+                args.n_eval_episodes,
+                dict(args.overrides) if algo != "sac" else {},
+                progress_csv=os.path.join(args.out, "progress.csv"),
+            )
             for algo, env_id, seed in keys
             if (algo, env_id, seed) not in finished
         ]

@@ -85,6 +85,8 @@ class ProbabilisticEnsemble(nn.Module):
     # Registered as buffers in __init__; declared here so type checkers see tensors, not ``Tensor | Module``.
     input_mean: th.Tensor
     input_std: th.Tensor
+    target_mean: th.Tensor
+    target_std: th.Tensor
     fitted: th.Tensor
 
     def __init__(
@@ -128,6 +130,11 @@ class ProbabilisticEnsemble(nn.Module):
         # Input normaliser, fitted on the buffer; buffers so that save/load restores it with the weights.
         self.register_buffer("input_mean", th.zeros(1, self.in_dim))
         self.register_buffer("input_std", th.ones(1, self.in_dim))
+        # Target normaliser: the networks predict standardised deltas. Raw deltas differ in scale by 100x and more
+        # (HalfCheetah: 0.03 for the height, ~10 for joint velocities); unscaled, the log-variance bounds (PETS:
+        # max 0.5) cap the large dims' std near 1.3 and a first fit on 1,000 random steps learned nothing of them.
+        self.register_buffer("target_mean", th.zeros(1, self.out_dim))
+        self.register_buffer("target_std", th.ones(1, self.out_dim))
         self.register_buffer("fitted", th.zeros((), dtype=th.bool))
 
     def _init_weight(self, fan_in: int, fan_out: int) -> th.Tensor:
@@ -144,7 +151,7 @@ class ProbabilisticEnsemble(nn.Module):
         return min_logvar + F.softplus(logvar - min_logvar)
 
     def forward(self, normalized_inputs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        """Mean and bounded log-variance for inputs already normalised, shape ``(M, N, in)``."""
+        """Mean and bounded log-variance of the *standardised* target for normalised inputs ``(M, N, in)``."""
         act = _ACTIVATIONS[self.activation]
         hidden = normalized_inputs
         n_layers = len(self.weights)
@@ -159,9 +166,11 @@ class ProbabilisticEnsemble(nn.Module):
         return (th.cat([obs, action], dim=-1) - self.input_mean) / self.input_std
 
     def predict(self, obs: th.Tensor, action: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        """Every member's Gaussian for the same rows: ``(N, obs)``, ``(N, act)`` -> mean, logvar ``(M, N, out)``."""
+        """Every member's Gaussian of the raw delta (and reward) for the same rows: ``(N, obs)``, ``(N, act)`` ->
+        mean, logvar ``(M, N, out)``."""
         inputs = self.normalize(obs, action).unsqueeze(0).expand(self.ensemble_size, -1, -1)
-        return self(inputs)
+        mean, logvar = self(inputs)
+        return mean * self.target_std + self.target_mean, logvar + 2.0 * th.log(self.target_std)
 
     def uncertainty(self, obs: th.Tensor, action: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """Epistemic and aleatoric standard deviations per row and output, each ``(N, out)``.
@@ -178,7 +187,9 @@ class ProbabilisticEnsemble(nn.Module):
         """Weights for rollouts, one group per entry of ``member_index`` (shape ``(G,)``).
 
         The input normaliser is folded into the first layer, which is exact:
-        ``((x - m) / s) W + b = x (W / s^T) + (b - (m / s) W)``.
+        ``((x - m) / s) W + b = x (W / s^T) + (b - (m / s) W)``; the target normaliser into the head: the mean
+        columns are scaled by ``s_t`` and shifted by ``m_t``, and ``2 log s_t`` is added to the log-variance
+        columns' bias and to both soft bounds, which shifts the bounded log-variance by exactly ``2 log s_t``.
         """
         with th.no_grad():
             w0 = self.weights[0][member_index]
@@ -188,13 +199,20 @@ class ProbabilisticEnsemble(nn.Module):
             folded_b0 = b0 - th.matmul((self.input_mean / self.input_std).unsqueeze(0), w0)
             weights = [folded_w0] + [w[member_index] for w in list(self.weights)[1:]]
             biases = [folded_b0] + [b[member_index] for b in list(self.biases)[1:]]
+            scale, shift = self.target_std, self.target_mean
+            log_var_shift = 2.0 * th.log(scale)
+            head_w, head_b = weights[-1], biases[-1]
+            weights[-1] = th.cat([head_w[..., : self.out_dim] * scale, head_w[..., self.out_dim :]], dim=-1)
+            biases[-1] = th.cat(
+                [head_b[..., : self.out_dim] * scale + shift, head_b[..., self.out_dim :] + log_var_shift], dim=-1
+            )
             weights = [w.to(dtype).contiguous() for w in weights]
             biases = [b.to(dtype).contiguous() for b in biases]
             return PlanningWeights(
                 weights=weights,
                 biases=biases,
-                min_logvar=self.min_logvar.detach().clone(),
-                max_logvar=self.max_logvar.detach().clone(),
+                min_logvar=(self.min_logvar + log_var_shift).detach().clone(),
+                max_logvar=(self.max_logvar + log_var_shift).detach().clone(),
                 activation=self.activation,
                 dtype=dtype,
             )
@@ -241,6 +259,12 @@ class ProbabilisticEnsemble(nn.Module):
         std = np.where(std < 1e-6, 1.0, std)
         self.input_mean.copy_(th.as_tensor(mean, dtype=th.float32))
         self.input_std.copy_(th.as_tensor(std, dtype=th.float32))
+
+    def fit_target_normalizer(self, targets: np.ndarray) -> None:
+        targets = targets.astype(np.float64)
+        std = targets.std(axis=0, keepdims=True)
+        self.target_mean.copy_(th.as_tensor(targets.mean(axis=0, keepdims=True), dtype=th.float32))
+        self.target_std.copy_(th.as_tensor(np.where(std < 1e-6, 1.0, std), dtype=th.float32))
 
     def loss(self, normalized_inputs: th.Tensor, targets: th.Tensor, loss_type: str = "nll") -> tuple[th.Tensor, th.Tensor]:
         """Training loss summed over members, and the per-member MSE. Shapes ``(M, B, in)``, ``(M, B, out)``."""
@@ -305,6 +329,7 @@ class ProbabilisticEnsemble(nn.Module):
             assert rewards is not None
             targets_np = np.concatenate([targets_np, rewards.reshape(-1, 1)], axis=-1)
         self.fit_normalizer(obs, actions)
+        self.fit_target_normalizer(targets_np)
 
         permutation = rng.permutation(n)
         n_holdout = min(int(n * holdout_ratio), max_holdout) if n >= 10 else 0
@@ -312,7 +337,7 @@ class ProbabilisticEnsemble(nn.Module):
         inputs = self.normalize(
             th.as_tensor(obs, dtype=th.float32, device=device), th.as_tensor(actions, dtype=th.float32, device=device)
         )
-        targets = th.as_tensor(targets_np, dtype=th.float32, device=device)
+        targets = (th.as_tensor(targets_np, dtype=th.float32, device=device) - self.target_mean) / self.target_std
         train_idx_t = th.as_tensor(train_idx, device=device)
         holdout_in = inputs[holdout_idx].unsqueeze(0).expand(self.ensemble_size, -1, -1)
         holdout_out = targets[holdout_idx].unsqueeze(0).expand(self.ensemble_size, -1, -1)
@@ -381,7 +406,10 @@ class ProbabilisticEnsemble(nn.Module):
         with th.no_grad():
             eval_in = holdout_in if n_holdout > 0 else inputs[train_idx_t].unsqueeze(0).expand(self.ensemble_size, -1, -1)
             eval_out = holdout_out if n_holdout > 0 else targets[train_idx_t].unsqueeze(0).expand(self.ensemble_size, -1, -1)
+            # Reported in raw units (the standardised ones are only for training and early stopping).
             mean, logvar = self(eval_in)
+            mean, eval_out = mean * self.target_std, eval_out * self.target_std
+            logvar = logvar + 2.0 * th.log(self.target_std)
             mse = float(((mean - eval_out) ** 2).mean())
             nll = float((0.5 * logvar + 0.5 * (mean - eval_out) ** 2 * th.exp(-logvar) + 0.5 * math.log(2 * math.pi)).mean())
             epistemic = float(mean.std(dim=0, unbiased=False).mean()) if self.ensemble_size > 1 else 0.0

@@ -50,6 +50,40 @@ def test_folded_normalizer_is_exact() -> None:
     th.testing.assert_close(mean1[0], ref_mean[2], rtol=1e-4, atol=1e-5)
 
 
+def test_folded_target_normalizer_is_exact() -> None:
+    th.manual_seed(0)
+    ens = ProbabilisticEnsemble(3, 2, ensemble_size=3, hidden_sizes=(16,), learn_reward=True)
+    rng = np.random.default_rng(0)
+    obs, act = rng.normal(5.0, 3.0, size=(100, 3)), rng.normal(size=(100, 2))
+    ens.fit_normalizer(obs, act)
+    ens.fit_target_normalizer(rng.normal([0.0, 1.0, -3.0, 7.0], [0.01, 1.0, 20.0, 3.0], size=(100, 4)))
+    o, a = th.as_tensor(obs[:10], dtype=th.float32), th.as_tensor(act[:10], dtype=th.float32)
+    ref_mean, ref_logvar = ens.predict(o, a)
+    net_mean, net_logvar = ens(ens.normalize(o, a).unsqueeze(0).expand(3, -1, -1))
+    th.testing.assert_close(ref_mean, net_mean * ens.target_std + ens.target_mean)
+    th.testing.assert_close(ref_logvar, net_logvar + 2 * th.log(ens.target_std))
+    for dtype, tol in ((th.float32, 1e-4), (th.bfloat16, 3e-2)):
+        pw = ens.planning_weights(th.arange(3), dtype)
+        mean, logvar = ens.rollout_step(pw, th.cat([o, a], -1).unsqueeze(0).expand(3, -1, -1).contiguous())
+        th.testing.assert_close(mean, ref_mean, rtol=tol, atol=tol * ens.target_std.max().item())
+        th.testing.assert_close(logvar, ref_logvar, rtol=tol, atol=tol * 10)
+
+
+def test_fit_learns_every_dim_whatever_its_scale() -> None:
+    # Deltas 1000x apart in scale (HalfCheetah: 0.03 for the height, ~10 for joint velocities): a short fit must
+    # explain both; with raw targets the log-variance bound capped the large dim and it learned nothing.
+    th.manual_seed(0)
+    obs, act, next_obs = linear_data(1000, 0.0)
+    delta = (next_obs - obs) * np.array([0.01, 10.0], dtype=np.float32)
+    ens = ProbabilisticEnsemble(2, 1, ensemble_size=3, hidden_sizes=(64, 64))
+    ens.fit(obs, act, obs + delta, epochs=20, batch_size=64, patience=20, rng=np.random.default_rng(0))
+    with th.no_grad():
+        mean, _ = ens.predict(th.as_tensor(obs), th.as_tensor(act))
+    residual = mean.mean(dim=0).numpy() - delta
+    r2 = 1.0 - residual.var(axis=0) / delta.var(axis=0)
+    assert (r2 > 0.95).all(), r2
+
+
 @pytest.mark.parametrize("loss_type", ["nll", "mse"])
 def test_fit_learns_linear_dynamics_and_noise(loss_type: str) -> None:
     th.manual_seed(0)
