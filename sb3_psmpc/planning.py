@@ -352,6 +352,11 @@ class ICEMOptimizer:
         self.alpha = alpha
         self.init_std = init_std
 
+    @property
+    def kept_count(self) -> int:
+        """Elites carried from one planning call to the next (the ``K`` of :attr:`PlanResult.kept_elites`)."""
+        return int(round(self.keep_elites_fraction * self.num_elites))
+
     def population_at(self, iteration: int) -> int:
         return max(int(self.population_size * self.population_decay ** (-iteration)), 2 * self.num_elites)
 
@@ -368,7 +373,7 @@ class ICEMOptimizer:
         device = init_mean.device
         mean = init_mean.clone()
         std = (self.init_std * (high - low) / 2.0).expand_as(mean).clone()
-        n_keep = int(round(self.keep_elites_fraction * self.num_elites))
+        n_keep = self.kept_count
         carried = kept_elites if kept_elites is not None and kept_elites.shape[1] > 0 else None
         best_value = th.full((n_envs,), -math.inf, device=device)
         best_seq = mean.clone()

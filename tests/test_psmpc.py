@@ -191,6 +191,20 @@ def test_n_envs_batched_learning(tiny_kwargs) -> None:
     assert members.shape == (2,) and (members >= 0).all()
 
 
+@pytest.mark.parametrize("optimizer", ["icem", "random"])
+def test_learn_with_every_optimizer_and_distillation(tiny_kwargs, optimizer: str) -> None:
+    # iCEM carries elites between calls: learn() updates the plan state per env, so its shape must be stable
+    # (an MPC episode beside an actor episode updates a subset of envs).
+    env = make_vec_env("Pendulum-v1", n_envs=2, seed=0)
+    model = PSMPC(
+        "MlpPolicy", env, seed=0, optimizer=optimizer, distill=True, actor_epochs=1, label_states_per_iter=2, **tiny_kwargs
+    )
+    model.learn(500)
+    assert model.replay_buffer.num_transitions() == 500
+    kept = model._plan_state[2]
+    assert kept.shape[1] == (model.policy.planner.optimizer.kept_count if optimizer == "icem" else 0)
+
+
 def test_sac_in_the_same_harness(tiny_kwargs) -> None:
     """SAC and PSMPC take the same env, callbacks and evaluation."""
     env = make_vec_env("Pendulum-v1", n_envs=1, seed=0)
