@@ -136,7 +136,7 @@ class TimedEvalCallback(BaseCallback):
         )
         self.logger.record(log_key, float(np.mean(returns)))
         if self.spec.progress_csv:
-            _append_csv(self.rows[-1], self.spec.progress_csv)
+            write_csv(self.rows[-1:], self.spec.progress_csv, append=True)
 
     def evaluate(self) -> None:
         began = time.perf_counter()
@@ -222,23 +222,16 @@ def run_many(
     return rows
 
 
-def write_csv(rows: Sequence[EvalRow], path: str) -> None:
+def write_csv(rows: Sequence[EvalRow], path: str, append: bool = False) -> None:
+    """Write ``rows`` to ``path`` (``append``: add them to it; the header is written when the file is new)."""
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    with open(path, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(EvalRow.__dataclass_fields__))
-        writer.writeheader()
-        for row in rows:
-            writer.writerow(asdict(row))
-
-
-def _append_csv(row: EvalRow, path: str) -> None:
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    new_file = not os.path.exists(path)
-    with open(path, "a", newline="") as f:
+    new_file = not append or not os.path.exists(path)
+    with open(path, "a" if append else "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(EvalRow.__dataclass_fields__))
         if new_file:
             writer.writeheader()
-        writer.writerow(asdict(row))
+        for row in rows:
+            writer.writerow(asdict(row))
 
 
 def read_csv(path: str) -> list[EvalRow]:

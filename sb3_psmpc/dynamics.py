@@ -169,7 +169,10 @@ class ProbabilisticEnsemble(nn.Module):
         """Every member's Gaussian of the raw delta (and reward) for the same rows: ``(N, obs)``, ``(N, act)`` ->
         mean, logvar ``(M, N, out)``."""
         inputs = self.normalize(obs, action).unsqueeze(0).expand(self.ensemble_size, -1, -1)
-        mean, logvar = self(inputs)
+        return self._destandardise(*self(inputs))
+
+    def _destandardise(self, mean: th.Tensor, logvar: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """Raw-unit Gaussian of the target from the networks' standardised one."""
         return mean * self.target_std + self.target_mean, logvar + 2.0 * th.log(self.target_std)
 
     def uncertainty(self, obs: th.Tensor, action: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
@@ -407,9 +410,8 @@ class ProbabilisticEnsemble(nn.Module):
             eval_in = holdout_in if n_holdout > 0 else inputs[train_idx_t].unsqueeze(0).expand(self.ensemble_size, -1, -1)
             eval_out = holdout_out if n_holdout > 0 else targets[train_idx_t].unsqueeze(0).expand(self.ensemble_size, -1, -1)
             # Reported in raw units (the standardised ones are only for training and early stopping).
-            mean, logvar = self(eval_in)
-            mean, eval_out = mean * self.target_std, eval_out * self.target_std
-            logvar = logvar + 2.0 * th.log(self.target_std)
+            mean, logvar = self._destandardise(*self(eval_in))
+            eval_out = eval_out * self.target_std + self.target_mean
             mse = float(((mean - eval_out) ** 2).mean())
             nll = float((0.5 * logvar + 0.5 * (mean - eval_out) ** 2 * th.exp(-logvar) + 0.5 * math.log(2 * math.pi)).mean())
             epistemic = float(mean.std(dim=0, unbiased=False).mean()) if self.ensemble_size > 1 else 0.0

@@ -245,6 +245,8 @@ class CEMOptimizer:
         the mean creep towards an optimum on the bound only slowly: ``tests/test_planning.py`` shows both)
     """
 
+    kept_count = 0  # no elites carried between calls
+
     def __init__(
         self,
         population_size: int = 500,
@@ -408,6 +410,8 @@ class ICEMOptimizer:
 
 class RandomShootingOptimizer:
     """Random shooting: uniform candidates, the best one wins (the baseline of Nagabandi et al.)."""
+
+    kept_count = 0  # no elites carried between calls
 
     def __init__(self, population_size: int = 1000) -> None:
         self.population_size = population_size

@@ -186,8 +186,7 @@ class MPCPolicy(BasePolicy):
         members = np.full(n_envs, -1, dtype=np.int64)
         # iCEM carries K elites between calls; a fresh episode has none, so they start as copies of the initial plan
         # (and the state keeps one shape for the whole run, which PSMPC.learn's per-env updates rely on).
-        n_kept = getattr(self.planner.optimizer, "kept_count", 0)
-        elites = np.repeat(mean[:, None], n_kept, axis=1).astype(np.float32)
+        elites = np.repeat(mean[:, None], self.planner.optimizer.kept_count, axis=1).astype(np.float32)
         return mean, members, elites
 
     def _reset_where(self, state: PlanState, episode_start: np.ndarray | None) -> PlanState:
