@@ -16,6 +16,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import torch as th
@@ -136,6 +137,13 @@ class ProbabilisticEnsemble(nn.Module):
         self.register_buffer("target_mean", th.zeros(1, self.out_dim))
         self.register_buffer("target_std", th.ones(1, self.out_dim))
         self.register_buffer("fitted", th.zeros((), dtype=th.bool))
+
+    def _load_from_state_dict(self, state_dict: dict[str, Any], prefix: str, *args: Any, **kwargs: Any) -> None:
+        # Saves made before the target normaliser existed trained on raw targets: mean 0 / std 1 is exactly that
+        # model, so they load unchanged instead of failing as "corrupt" (every other key stays required).
+        for name, value in (("target_mean", 0.0), ("target_std", 1.0)):
+            state_dict.setdefault(prefix + name, th.full_like(getattr(self, name), value))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def _init_weight(self, fan_in: int, fan_out: int) -> th.Tensor:
         # Truncated normal with std 1/(2 sqrt(fan_in)), as PETS initialises its ensemble layers.

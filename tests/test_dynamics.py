@@ -69,6 +69,21 @@ def test_folded_target_normalizer_is_exact() -> None:
         th.testing.assert_close(logvar, ref_logvar, rtol=tol, atol=tol * 10)
 
 
+def test_state_dict_from_before_the_target_normalizer_loads_unchanged() -> None:
+    th.manual_seed(0)
+    old = ProbabilisticEnsemble(3, 2, ensemble_size=2, hidden_sizes=(8,))
+    state = {k: v for k, v in old.state_dict().items() if not k.startswith("target_")}  # an older save
+    new = ProbabilisticEnsemble(3, 2, ensemble_size=2, hidden_sizes=(8,))
+    new.fit_target_normalizer(np.random.default_rng(0).normal(size=(50, 3)) * 5.0)  # not the identity any more
+    new.load_state_dict(state)
+    x, u = th.randn(4, 3), th.randn(4, 2)
+    for a, b in zip(new.predict(x, u), old.predict(x, u)):
+        th.testing.assert_close(a, b)
+    del state["biases.0"]
+    with pytest.raises(RuntimeError, match="biases.0"):
+        new.load_state_dict(state)  # any other missing key still fails
+
+
 def test_fit_learns_every_dim_whatever_its_scale() -> None:
     # Deltas 1000x apart in scale (HalfCheetah: 0.03 for the height, ~10 for joint velocities): a short fit must
     # explain both; with raw targets the log-variance bound capped the large dim and it learned nothing.
