@@ -45,6 +45,12 @@ def main(argv: list[str] | None = None) -> None:
         help="job order: every env of an algo first ('algo'), or every algo of an env first ('env')",
     )
     parser.add_argument(
+        "--budget",
+        type=int,
+        default=None,
+        help="env steps per run instead of the env's budget (e.g. SAC at 100,000 on Pusher-v5, the issue's bar)",
+    )
+    parser.add_argument(
         "--eval-points", type=int, default=2, help="evaluations per run, evenly spaced, the last at the budget"
     )
     args = parser.parse_args(argv)
@@ -58,7 +64,11 @@ def main(argv: list[str] | None = None) -> None:
         for r in read_csv(os.path.join(args.out, name))
     ]
     previous = list({(r.algo, r.env_id, r.seed, r.timesteps): r for r in previous_rows}.values())
-    finished = {(r.algo, r.env_id, r.seed) for r in previous if r.timesteps >= TARGETS[r.env_id][0]}
+
+    def budget_of(env_id: str) -> int:
+        return args.budget if args.budget is not None else TARGETS[env_id][0]
+
+    finished = {(r.algo, r.env_id, r.seed) for r in previous if r.timesteps >= budget_of(r.env_id)}
     if args.summarize_only:
         rows = previous
     else:
@@ -72,8 +82,8 @@ def main(argv: list[str] | None = None) -> None:
                 algo,
                 env_id,
                 seed,
-                TARGETS[env_id][0],
-                TARGETS[env_id][0] // args.eval_points,
+                budget_of(env_id),
+                budget_of(env_id) // args.eval_points,
                 args.n_eval_episodes,
                 dict(args.overrides) if algo != "sac" else {},
                 progress_csv=os.path.join(args.out, "progress.csv"),

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import torch as th
 
-from sb3_psmpc.dynamics import ProbabilisticEnsemble
+from sb3_psmpc.dynamics import PlanningWeights, ProbabilisticEnsemble
 
 __all__ = [
     "PROPAGATIONS",
@@ -86,6 +86,11 @@ class TrajectoryEvaluator:
         self.frozen_dims = list(frozen_dims) if frozen_dims else None
         self.model_evaluations = 0
 
+    def prepare_weights(self, members: th.Tensor | None, device: th.device) -> PlanningWeights:
+        """The ensemble's weights gathered for ``members`` (or all members) and folded, for :meth:`evaluate`."""
+        index = members.to(device) if members is not None else th.arange(self.ensemble.ensemble_size, device=device)
+        return self.ensemble.planning_weights(index, self.dtype)
+
     def _check_reward(self, reward: th.Tensor, rows: int, what: str) -> th.Tensor:
         if reward.shape != (rows,):
             raise ValueError(
@@ -100,12 +105,15 @@ class TrajectoryEvaluator:
         action_sequences: th.Tensor,
         members: th.Tensor | None = None,
         generator: th.Generator | None = None,
+        weights: PlanningWeights | None = None,
     ) -> th.Tensor:
         """Mean over particles of the summed rewards (Eq. 6), no reward after a predicted terminal state.
 
         :param obs: ``(E, obs_dim)`` current observations, one per env
         :param action_sequences: ``(E, N, H, A)`` candidates
         :param members: ``(E,)`` member index per env for Thompson sampling; ``None`` uses :attr:`propagation`
+        :param weights: :meth:`prepare_weights` of the same ``members``, to reuse over several calls with one
+            model (the optimizer's iterations); built here when ``None``
         :return: ``(E, N)`` estimated returns
         """
         n_envs, n_cand, horizon, act_dim = action_sequences.shape
@@ -121,18 +129,17 @@ class TrajectoryEvaluator:
         if mode == "fixed":
             assert members is not None
             n_groups, per_group = n_envs, n_cand * n_particles
-            pw = ens.planning_weights(members.to(device), self.dtype)
             state = obs[:, None, :].expand(n_envs, per_group, obs_dim)
         else:
             n_groups = ens.ensemble_size
             per_member = n_particles // n_groups if mode != "expectation" else n_particles
             per_group = n_envs * n_cand * per_member
-            pw = ens.planning_weights(th.arange(n_groups, device=device), self.dtype)
             state = obs[None, :, None, None, :].expand(
                 n_groups if mode != "expectation" else 1, n_envs, n_cand, per_member, obs_dim
             )
             state = state.reshape(state.shape[0], -1, obs_dim)
         state = state.contiguous()
+        pw = weights if weights is not None else self.prepare_weights(members, device)
         n_rows_groups, group_rows = state.shape[0], state.shape[1]
         rows = n_rows_groups * group_rows
         # Preallocated once per call, reused every step: the model input (obs and action written in place), the
@@ -499,8 +506,11 @@ class Planner:
         :param members: ``(E,)`` member per env for Thompson sampling, or ``None``
         """
         low, high = self.action_low, self.action_high
+        # The model does not change during one plan: gather and fold its weights once for all iterations (and
+        # keep their preallocated hidden-layer buffers), not once per evaluate call (~4% of a plan call).
+        weights = self.evaluator.prepare_weights(members, obs.device)
 
         def objective(samples: th.Tensor) -> th.Tensor:
-            return self.evaluator.evaluate(obs, samples, members, generator)
+            return self.evaluator.evaluate(obs, samples, members, generator, weights)
 
         return self.optimizer.optimize(objective, init_mean, low, high, kept_elites, generator)

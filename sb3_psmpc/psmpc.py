@@ -106,6 +106,11 @@ class PSMPC(BaseAlgorithm):
         (which also holds the actor's states, DAgger-style) labelled by the planner. Under Thompson sampling an
         executed action comes from a uniformly drawn member, so the actor's Gaussian mean, fitted by likelihood,
         tends to ``1/M sum_j P_j(x)`` on those states too.
+    :param label_max_age: actor fits a label is kept for: Eq. 7's label is the *current* planner's action, and
+        labels made by the planners of much weaker early models mislead the actor (on Pendulum-v1 an actor fitted
+        on every label ever made reached 43-63% of the planner's return, docs/benchmarks.md). ``1`` keeps only
+        the labels made since the last fit (the last MPC episode's executed actions and this iteration's
+        relabelled states); ``None`` keeps every label (DAgger's aggregation).
     :param policy_kwargs: extra arguments of the policy (``net_arch``, ``activation``, ``optimizer_kwargs``,
         ``actor_net_arch``, ...)
     :param stats_window_size: episodes averaged for the rollout logs
@@ -156,6 +161,7 @@ class PSMPC(BaseAlgorithm):
         actor_learning_rate: float = 1e-3,
         label_states_per_iter: int = 100,
         relabel: str = "ensemble-mean",
+        label_max_age: int | None = None,
         policy_kwargs: dict[str, Any] | None = None,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
@@ -227,9 +233,15 @@ class PSMPC(BaseAlgorithm):
         self.actor_learning_rate = actor_learning_rate
         self.label_states_per_iter = label_states_per_iter
         self.relabel = relabel
+        if label_max_age is not None and label_max_age < 1:
+            raise ValueError(f"label_max_age must be >= 1 (actor fits) or None (keep every label), got {label_max_age}")
+        self.label_max_age = label_max_age
         self._act_with = "planner"
+        # The actor's data set D' with labels, in chunks tagged by the actor fit they were made before.
         self._distill_states: list[np.ndarray] = []
         self._distill_labels: list[np.ndarray] = []
+        self._distill_made_at: list[int] = []
+        self._actor_fits = 0
         self.env_id = env_id
         self._n_updates = 0
         self._episodes_since_fit = 0
@@ -388,8 +400,7 @@ class PSMPC(BaseAlgorithm):
                 part[planning] = new_part
             actions[planning] = planned
             if self.distill and self.relabel.startswith("executed"):
-                self._distill_states.append(obs[planning])
-                self._distill_labels.append(planned)
+                self._add_labels(obs[planning], planned)
         if (~planning).any():
             assert self.policy.actor is not None
             actions[~planning], _ = self.policy.actor.predict(obs[~planning], deterministic=False)
@@ -501,8 +512,13 @@ class PSMPC(BaseAlgorithm):
             began = time.perf_counter()
             labels = self.policy.label_states(states, self.relabel.removeprefix("executed+"))
             self.logger.record("time/label_time_per_state", (time.perf_counter() - began) / len(states))
-            self._distill_states.append(states)
-            self._distill_labels.append(labels)
+            self._add_labels(states, labels)
+        if self.label_max_age is not None:
+            keep = [self._actor_fits - made < self.label_max_age for made in self._distill_made_at]
+            self._distill_states = [chunk for chunk, k in zip(self._distill_states, keep) if k]
+            self._distill_labels = [chunk for chunk, k in zip(self._distill_labels, keep) if k]
+            self._distill_made_at = [made for made, k in zip(self._distill_made_at, keep) if k]
+        self._actor_fits += 1
         if not self._distill_states:
             return
         dataset_states = np.concatenate(self._distill_states)
@@ -510,6 +526,11 @@ class PSMPC(BaseAlgorithm):
         nll = self.policy.actor.fit(dataset_states, dataset_labels, self.actor_epochs, self.actor_batch_size)
         self.logger.record("train/actor_nll", nll)
         self.logger.record("train/actor_dataset_size", len(dataset_states))
+
+    def _add_labels(self, states: np.ndarray, labels: np.ndarray) -> None:
+        self._distill_states.append(states)
+        self._distill_labels.append(labels)
+        self._distill_made_at.append(self._actor_fits)
 
     @property
     def actor(self) -> ActorPolicy | None:
@@ -578,7 +599,14 @@ class PSMPC(BaseAlgorithm):
 
     # ------------------------------------------------------------------ save / load
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "replay_buffer", "_plan_state", "_distill_states", "_distill_labels"]
+        return [
+            *super()._excluded_save_params(),
+            "replay_buffer",
+            "_plan_state",
+            "_distill_states",
+            "_distill_labels",
+            "_distill_made_at",
+        ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         # The policy's state dict holds every weight: ensemble members, logvar bounds, input normaliser, actor.

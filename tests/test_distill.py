@@ -165,6 +165,21 @@ def test_executed_plus_member_labels_both_sources(tiny_kwargs) -> None:
         PSMPC("MlpPolicy", "Pendulum-v1", distill=True, relabel="executed+bogus")
 
 
+def test_label_max_age_keeps_only_recent_labels(tiny_kwargs) -> None:
+    """label_max_age=1: the actor is fitted on labels made since its last fit, never on older planners' labels."""
+    distill_kwargs = dict(distill=True, relabel="executed+member", label_states_per_iter=4, actor_epochs=2)
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=4, label_max_age=1, **distill_kwargs, **tiny_kwargs)
+    model.learn(1050)  # 50 random steps, then MPC / actor episode pairs: several actor fits
+    assert model._actor_fits >= 3
+    # What is held now: the chunks kept at the last fit (all made just before it) plus the executed labels of the
+    # MPC episode since, all tagged with the last fit's index or later.
+    assert min(model._distill_made_at) >= model._actor_fits - 1
+    kept = sum(len(s) for s, made in zip(model._distill_states, model._distill_made_at) if made == model._actor_fits - 1)
+    assert kept == 200 + 4  # one MPC episode's executed actions and this fit's relabelled states
+    with pytest.raises(ValueError, match="label_max_age"):
+        PSMPC("MlpPolicy", "Pendulum-v1", distill=True, label_max_age=0)
+
+
 def test_onnx_export_matches_torch(distilled, tmp_path) -> None:
     import importlib.util
     import pathlib

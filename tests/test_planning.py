@@ -175,3 +175,19 @@ def test_frozen_dims_are_not_predicted() -> None:
     frozen = TrajectoryEvaluator(ens, x0, None, 2, frozen_dims=[0]).evaluate(th.zeros(1, 2), th.zeros(1, 2, 3, 1))
     th.testing.assert_close(moving, th.full((1, 2), 1.0 + 2.0 + 3.0), atol=0.1, rtol=0)  # up to aleatoric noise
     th.testing.assert_close(frozen, th.zeros(1, 2))
+
+
+@pytest.mark.parametrize("members", [None, th.tensor([1, 0])])
+def test_weights_prepared_once_per_plan_give_the_same_returns(members: th.Tensor | None) -> None:
+    """Planner.plan folds the weights once for all its iterations; that must not change any return."""
+    th.manual_seed(0)
+    ens = ProbabilisticEnsemble(2, 1, ensemble_size=2, hidden_sizes=(8,))
+    reward = lambda o, a, n: -(n**2).sum(-1)  # noqa: E731
+    obs = th.randn(2, 2)
+    ev = TrajectoryEvaluator(ens, reward, None, num_particles=2, propagation="tsinf")
+    prepared = ev.prepare_weights(members, obs.device)
+    for _ in range(3):  # several calls on one prepared set, as CEM's iterations make
+        acts = th.rand(2, 5, 3, 1)
+        fresh = ev.evaluate(obs, acts, members, th.Generator().manual_seed(1))
+        reused = ev.evaluate(obs, acts, members, th.Generator().manual_seed(1), prepared)
+        th.testing.assert_close(reused, fresh, rtol=0, atol=0)
