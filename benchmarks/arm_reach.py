@@ -22,23 +22,17 @@ from typing import Any
 
 import numpy as np
 
+from sb3_psmpc.compare import deterministic_episode
+
 ENV_ID = "sb3_psmpc/Arm7DoFReach-v0"
 FIELDS = ["algo", "seed", "timesteps", "train_seconds", "final_distance", "final_distance_std", "eval_return"]
 
 
 def evaluate_final_distance(model: Any, env: Any, n_episodes: int) -> tuple[float, float, float]:
     """Mean and std of the last step's ``info["distance"]`` over deterministic episodes, and the mean return."""
-    distances, returns = [], []
-    for _ in range(n_episodes):
-        obs, _ = env.reset()
-        episode_start, done, total, state, info = True, False, 0.0, None, {}
-        while not done:
-            action, state = model.predict(obs, state=state, episode_start=np.array([episode_start]), deterministic=True)
-            obs, reward, terminated, truncated, info = env.step(action)
-            episode_start, done, total = False, terminated or truncated, total + float(reward)
-        distances.append(float(info["distance"]))
-        returns.append(total)
-    return float(np.mean(distances)), float(np.std(distances)), float(np.mean(returns))
+    episodes = [deterministic_episode(model, env) for _ in range(n_episodes)]
+    distances = [float(e.last_info["distance"]) for e in episodes]
+    return float(np.mean(distances)), float(np.std(distances)), float(np.mean([e.episode_return for e in episodes]))
 
 
 def run(algo: str, seed: int, budget: int, eval_freq: int, n_eval_episodes: int, overrides: dict, out: str) -> None:

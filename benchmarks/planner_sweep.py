@@ -23,30 +23,19 @@ import torch as th
 
 import sb3_psmpc.envs  # noqa: F401  (our env ids)
 from sb3_psmpc import PSMPC, load_hyperparams
+from sb3_psmpc.compare import deterministic_episode
 from sb3_psmpc.planning import make_optimizer
 
 
 def evaluate(model: PSMPC, env: gym.Env, episodes: int, seed: int) -> dict[str, float]:
     env.reset(seed=seed)
-    totals: dict[str, list[float]] = {"return": []}
-    steps, began = 0, time.perf_counter()
-    for _ in range(episodes):
-        obs, _ = env.reset()
-        state, start, done = None, True, False
-        sums: dict[str, float] = {"return": 0.0}
-        while not done:
-            action, state = model.predict(obs, state=state, episode_start=np.array([start]), deterministic=True)
-            obs, reward, terminated, truncated, info = env.step(action)
-            start, done, steps = False, terminated or truncated, steps + 1
-            sums["return"] += float(reward)
-            for key, value in info.items():
-                if key.startswith("reward_"):
-                    sums[key] = sums.get(key, 0.0) + float(value)
-        for key, value in sums.items():
-            totals.setdefault(key, []).append(value)
-    result = {key: float(np.mean(values)) for key, values in totals.items()}
-    result["ms_per_step"] = 1e3 * (time.perf_counter() - began) / steps
-    return result
+    began = time.perf_counter()
+    results = [deterministic_episode(model, env) for _ in range(episodes)]
+    summary = {"return": float(np.mean([r.episode_return for r in results]))}
+    for key in results[0].reward_parts:
+        summary[key] = float(np.mean([r.reward_parts[key] for r in results]))
+    summary["ms_per_step"] = 1e3 * (time.perf_counter() - began) / sum(r.steps for r in results)
+    return summary
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -26,6 +26,8 @@ from stable_baselines3.common.evaluation import evaluate_policy
 __all__ = [
     "RunSpec",
     "EvalRow",
+    "EpisodeResult",
+    "deterministic_episode",
     "TimedEvalCallback",
     "run_one",
     "run_many",
@@ -77,6 +79,37 @@ class EvalRow:
     train_seconds: float
     eval_mean: float
     eval_std: float
+
+
+@dataclass
+class EpisodeResult:
+    """One evaluation episode: its return and length, the last step's ``info``, and the episode sums of the
+    ``info`` entries named ``reward_*`` (the parts of the reward that MuJoCo envs report, e.g. Reacher's distance)."""
+
+    episode_return: float
+    steps: int
+    last_info: dict[str, Any]
+    reward_parts: dict[str, float]
+
+
+def deterministic_episode(model: Any, env: Any) -> EpisodeResult:
+    """Run one deterministic episode of ``model`` on a (non-vectorised) gymnasium ``env``, from its next reset.
+
+    ``episode_start`` is passed as SB3's ``evaluate_policy`` passes it, so the planner starts each episode with a
+    fresh plan; the env is reset here without a seed (seed it once beforehand for a reproducible sequence).
+    """
+    obs, _ = env.reset()
+    state, start, done = None, True, False
+    total, steps, info = 0.0, 0, {}
+    parts: dict[str, float] = {}
+    while not done:
+        action, state = model.predict(obs, state=state, episode_start=np.array([start]), deterministic=True)
+        obs, reward, terminated, truncated, info = env.step(action)
+        start, done, steps, total = False, terminated or truncated, steps + 1, total + float(reward)
+        for key, value in info.items():
+            if key.startswith("reward_"):
+                parts[key] = parts.get(key, 0.0) + float(value)
+    return EpisodeResult(total, steps, dict(info), parts)
 
 
 def _make_model(spec: RunSpec, env: Any) -> Any:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 
+import numpy as np
 import pytest
 
 from sb3_psmpc.compare import RunSpec, main, read_csv, run_many, summarize
@@ -68,3 +69,29 @@ def test_ray_path_with_a_local_cluster(tmp_path) -> None:
         ray.shutdown()
     assert sorted(r.seed for r in rows) == [0, 1]
     assert "| Pendulum-v1 | psmpc | 40 |" in summarize(rows)
+
+
+def test_deterministic_episode_resets_the_plan_and_sums_reward_parts() -> None:
+    import gymnasium as gym
+
+    from sb3_psmpc.compare import deterministic_episode
+
+    class Recorder:
+        def __init__(self) -> None:
+            self.starts: list[bool] = []
+
+        def predict(self, obs, state=None, episode_start=None, deterministic=False):
+            assert deterministic
+            self.starts.append(bool(episode_start[0]))
+            return np.full(2, 0.1, dtype=np.float32), state
+
+    env = gym.make("Reacher-v5")
+    env.reset(seed=0)
+    model = Recorder()
+    first, second = deterministic_episode(model, env), deterministic_episode(model, env)
+    assert first.steps == second.steps == 50
+    assert model.starts == ([True] + [False] * 49) * 2  # each episode starts with a fresh plan
+    for episode in (first, second):
+        assert set(episode.reward_parts) == {"reward_dist", "reward_ctrl"}
+        assert sum(episode.reward_parts.values()) == pytest.approx(episode.episode_return, rel=1e-6)
+        assert "reward_dist" in episode.last_info
