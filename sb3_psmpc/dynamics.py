@@ -308,6 +308,8 @@ class ProbabilisticEnsemble(nn.Module):
         bootstrap: bool = True,
         max_holdout: int = 5000,
         rng: np.random.Generator | None = None,
+        selection: str = "mse",
+        standardize_targets: bool = True,
     ) -> FitReport:
         """Fit all members on the transitions, with a held-out split and early stopping.
 
@@ -324,9 +326,15 @@ class ProbabilisticEnsemble(nn.Module):
         :param holdout_ratio: fraction of transitions held out for validation and early stopping
         :param patience: epochs without a >1% holdout improvement of any member before stopping
         :param loss_type: ``"nll"`` (Eq. 5) or ``"mse"`` (Eq. 2)
+        :param selection: the per-member holdout score that picks the kept epoch and stops early: ``"mse"`` (PETS,
+            mbrl-lib) or ``"nll"`` (the Gaussian NLL: it also judges the predicted variance)
+        :param standardize_targets: train on per-dim standardised targets (folded back exactly for planning);
+            ``False`` trains on raw deltas (mean 0 / std 1 in the target normaliser)
         """
         if loss_type not in ("nll", "mse"):
             raise ValueError(f"loss_type must be 'nll' or 'mse', got {loss_type!r}")
+        if selection not in ("mse", "nll"):
+            raise ValueError(f"selection must be 'mse' or 'nll', got {selection!r}")
         if self.learn_reward and rewards is None:
             raise ValueError("This ensemble learns the reward, so fit() needs rewards")
         start = time.perf_counter()
@@ -340,7 +348,11 @@ class ProbabilisticEnsemble(nn.Module):
             assert rewards is not None
             targets_np = np.concatenate([targets_np, rewards.reshape(-1, 1)], axis=-1)
         self.fit_normalizer(obs, actions)
-        self.fit_target_normalizer(targets_np)
+        if standardize_targets:
+            self.fit_target_normalizer(targets_np)
+        else:
+            self.target_mean.zero_()
+            self.target_std.fill_(1.0)
 
         permutation = rng.permutation(n)
         n_holdout = min(int(n * holdout_ratio), max_holdout) if n >= 10 else 0
@@ -365,14 +377,17 @@ class ProbabilisticEnsemble(nn.Module):
             group["lr"] = learning_rate
 
         def holdout_scores() -> th.Tensor:
+            """Per-member holdout score that early stopping and best-epoch selection minimise."""
             with th.no_grad():
                 if n_holdout == 0:
-                    return self.loss(
-                        inputs[train_idx_t].unsqueeze(0).expand(self.ensemble_size, -1, -1),
-                        targets[train_idx_t].unsqueeze(0).expand(self.ensemble_size, -1, -1),
-                        loss_type,
-                    )[1]
-                return self.loss(holdout_in, holdout_out, loss_type)[1]
+                    eval_in = inputs[train_idx_t].unsqueeze(0).expand(self.ensemble_size, -1, -1)
+                    eval_out = targets[train_idx_t].unsqueeze(0).expand(self.ensemble_size, -1, -1)
+                else:
+                    eval_in, eval_out = holdout_in, holdout_out
+                if selection == "mse":
+                    return self.loss(eval_in, eval_out, loss_type)[1]
+                mean, logvar = self(eval_in)
+                return (0.5 * logvar + 0.5 * (mean - eval_out) ** 2 * th.exp(-logvar)).mean(dim=(1, 2))
 
         best_scores = holdout_scores()
         best_state = copy.deepcopy(self.state_dict())
@@ -393,7 +408,8 @@ class ProbabilisticEnsemble(nn.Module):
             epochs_run = epoch + 1
             epoch_losses.append(float(th.stack(batch_losses).mean()) / self.ensemble_size)
             scores = holdout_scores()
-            improved = (best_scores - scores) / best_scores.clamp_min(1e-12) > 0.01
+            # Relative improvement; the NLL may be negative, hence the magnitude in the denominator.
+            improved = (best_scores - scores) / best_scores.abs().clamp_min(1e-12) > 0.01
             if bool(improved.any()):
                 epochs_since_improvement = 0
                 state = self.state_dict()

@@ -86,6 +86,10 @@ class PSMPC(BaseAlgorithm):
     :param patience: epochs without holdout improvement before a refit stops
     :param model_loss: ``"nll"`` (Eq. 5) or ``"mse"`` (Eq. 2)
     :param bootstrap: train each member on its own bootstrap resample
+    :param model_selection: holdout score that picks each member's kept epoch: ``"mse"`` or ``"nll"``
+    :param standardize_targets: train the model on per-dim standardised deltas (needed where delta scales differ
+        by orders of magnitude, e.g. HalfCheetah-v5); ``False`` trains on raw deltas (the InvertedPendulum-v5 YAML:
+        docs/benchmarks.md)
     :param buffer_size: transitions kept (per env)
     :param reward_fn: batched torch ``(obs, action, next_obs) -> (N,)``, or the name of one in
         ``sb3_psmpc.rewards.PLANNING_REWARDS``; defaults to the known reward of the env id
@@ -149,6 +153,8 @@ class PSMPC(BaseAlgorithm):
         patience: int = 5,
         model_loss: str = "nll",
         bootstrap: bool = True,
+        model_selection: str = "mse",
+        standardize_targets: bool = True,
         buffer_size: int = 1_000_000,
         reward_fn: Any = None,
         termination_fn: Any = None,
@@ -219,6 +225,10 @@ class PSMPC(BaseAlgorithm):
         self.patience = patience
         self.model_loss = model_loss
         self.bootstrap = bootstrap
+        if model_selection not in ("mse", "nll"):
+            raise ValueError(f"model_selection must be 'mse' or 'nll', got {model_selection!r}")
+        self.model_selection = model_selection
+        self.standardize_targets = standardize_targets
         self.buffer_size = buffer_size
         self.reward_fn = reward_fn
         self.termination_fn = termination_fn
@@ -482,6 +492,8 @@ class PSMPC(BaseAlgorithm):
             patience=self.patience,
             loss_type=self.model_loss,
             bootstrap=self.bootstrap,
+            selection=self.model_selection,
+            standardize_targets=self.standardize_targets,
             rng=np.random.default_rng(np.random.randint(2**31 - 1)),
         )
         self.policy.set_training_mode(False)

@@ -138,3 +138,30 @@ def test_learned_reward_needs_rewards() -> None:
         ens.fit(obs, act, next_obs)
     report = ens.fit(obs, act, next_obs, rewards=-(obs[:, 0] ** 2), epochs=2)
     assert np.isfinite(report.holdout_mse)
+
+
+def test_holdout_selection_keeps_the_epoch_best_by_its_own_score() -> None:
+    """selection='nll' keeps epochs by holdout NLL, 'mse' by holdout MSE: each wins on its own measure."""
+    obs, act, nxt = linear_data(1500, noise=0.05)
+    reports = {}
+    for selection in ("mse", "nll"):
+        th.manual_seed(0)
+        ens = ProbabilisticEnsemble(2, 1, ensemble_size=3, hidden_sizes=(32, 32))
+        # Same seeds and no early stop: both see the same training run and differ only in the epochs they keep.
+        reports[selection] = ens.fit(obs, act, nxt, epochs=30, patience=31, selection=selection, rng=np.random.default_rng(0))
+    assert reports["nll"].holdout_nll <= reports["mse"].holdout_nll + 0.02
+    assert reports["mse"].holdout_mse <= reports["nll"].holdout_mse * 1.05
+    with pytest.raises(ValueError, match="selection"):
+        ProbabilisticEnsemble(2, 1).fit(obs, act, nxt, epochs=1, selection="bogus")
+
+
+def test_raw_targets_leave_the_target_normalizer_at_identity() -> None:
+    obs, act, nxt = linear_data(400, noise=0.01)
+    ens = ProbabilisticEnsemble(2, 1, ensemble_size=2, hidden_sizes=(16,))
+    ens.fit(obs, act, nxt, epochs=2)
+    assert not th.allclose(ens.target_std, th.ones_like(ens.target_std))  # standardised by default
+    raw = ProbabilisticEnsemble(2, 1, ensemble_size=2, hidden_sizes=(16,))
+    report = raw.fit(obs, act, nxt, epochs=60, patience=61, standardize_targets=False)
+    th.testing.assert_close(raw.target_mean, th.zeros_like(raw.target_mean))
+    th.testing.assert_close(raw.target_std, th.ones_like(raw.target_std))
+    assert report.holdout_mse < 0.5 * float(((nxt - obs) ** 2).mean())  # and it still learns the deltas
