@@ -36,6 +36,9 @@ InvertedPendulum-v5:
   policy: MlpPolicy
   # The env's reward is flat (1 per upright step): plan with a small cart-centring term (see rewards.py).
   reward_fn: inverted_pendulum_centered
+  # Raw-delta model: with standardised deltas the pole fell in every evaluation (seed 0: 53 at 1,500 and 81 at
+  # 3,000 steps, 1000 with raw deltas; docs/benchmarks.md). The standardised fit over-estimated the velocity noise.
+  standardize_targets: false
   horizon: 15
   population_size: 200
   num_elites: 20
