@@ -20,7 +20,7 @@ import time
 
 import numpy as np
 
-from sb3_psmpc.compare import RunSpec, read_csv, run_many
+from sb3_psmpc.compare import RunSpec, read_csv, run_many, write_csv
 
 BUDGETS = {"Pendulum-v1": 2_000, "InvertedPendulum-v5": 3_000, "Reacher-v5": 5_000, "sb3_psmpc/Arm7DoFReach-v0": 15_000}
 RANDOM_RETURN = {"Pendulum-v1": -1230.0, "InvertedPendulum-v5": 8.0, "Reacher-v5": -43.0}  # measured, see docs
@@ -109,15 +109,34 @@ def main(argv: list[str] | None = None) -> None:
                     progress_csv=os.path.join(args.out, "progress.csv"),
                 )
             )
-    run_many(specs, args.workers, csv_path=csv_path)
-    rows = read_csv(csv_path)
+    # Runs of an earlier call into the same folder (other envs or seeds) are kept, not overwritten.
+    this_call = {(spec.env_id, spec.seed) for spec in specs}
+    kept = [r for r in read_csv(csv_path) if (r.env_id, r.seed) not in this_call] if os.path.exists(csv_path) else []
+    new_path = os.path.join(args.out, "results_new.csv")
+    rows = kept + run_many(specs, args.workers, csv_path=new_path)
+    write_csv(rows, csv_path)
 
+    lat_path = os.path.join(args.out, "latency.csv")
     lat_rows = []
+    if os.path.exists(lat_path):
+        with open(lat_path) as f:
+            for r in csv.DictReader(f):
+                if (r["env_id"], int(r["seed"])) not in this_call:
+                    lat_rows.append(
+                        (
+                            r["env_id"],
+                            int(r["seed"]),
+                            float(r["actor_s"]),
+                            float(r["planner_s"]),
+                            float(r["planner_over_actor"]),
+                        )
+                    )
     for spec in specs:
         path = os.path.join(args.out, "models", f"psmpc-actor_{spec.env_id.replace('/', '_')}_{spec.seed}.zip")
         actor_s, planner_s = latency(path, spec.env_id)
         lat_rows.append((spec.env_id, spec.seed, actor_s, planner_s, planner_s / actor_s))
-    with open(os.path.join(args.out, "latency.csv"), "w", newline="") as f:
+    lat_rows.sort(key=lambda r: (r[0], r[1]))
+    with open(lat_path, "w", newline="") as f:
         writer = csv.writer(f)
         writer.writerow(["env_id", "seed", "actor_s", "planner_s", "planner_over_actor"])
         writer.writerows(lat_rows)
