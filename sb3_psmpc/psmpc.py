@@ -110,11 +110,11 @@ class PSMPC(BaseAlgorithm):
         (which also holds the actor's states, DAgger-style) labelled by the planner. Under Thompson sampling an
         executed action comes from a uniformly drawn member, so the actor's Gaussian mean, fitted by likelihood,
         tends to ``1/M sum_j P_j(x)`` on those states too.
-    :param label_max_age: actor fits a label is kept for: Eq. 7's label is the *current* planner's action, and
-        labels made by the planners of much weaker early models mislead the actor (on Pendulum-v1 an actor fitted
-        on every label ever made reached 43-63% of the planner's return, docs/benchmarks.md). ``1`` keeps only
-        the labels made since the last fit (the last MPC episode's executed actions and this iteration's
-        relabelled states); ``None`` keeps every label (DAgger's aggregation).
+    :param label_max_age: actor fits a label is kept for. Eq. 7's label is the *current* planner's action, so
+        labels made by the planners of earlier, weaker models may be dropped: ``1`` keeps only the labels made
+        since the last fit (the last MPC episode's executed actions and this iteration's relabelled states);
+        ``None`` keeps every label (DAgger's aggregation). On Pendulum-v1 (one seed) ``2`` gave 0.88 of the
+        planner's return against 0.82 with every label kept, within evaluation noise (docs/benchmarks.md).
     :param policy_kwargs: extra arguments of the policy (``net_arch``, ``activation``, ``optimizer_kwargs``,
         ``actor_net_arch``, ...)
     :param stats_window_size: episodes averaged for the rollout logs
