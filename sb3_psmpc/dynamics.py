@@ -277,6 +277,11 @@ class ProbabilisticEnsemble(nn.Module):
         self.target_mean.copy_(th.as_tensor(targets.mean(axis=0, keepdims=True), dtype=th.float32))
         self.target_std.copy_(th.as_tensor(np.where(std < 1e-6, 1.0, std), dtype=th.float32))
 
+    @staticmethod
+    def _nll_terms(logvar: th.Tensor, sq_err: th.Tensor) -> th.Tensor:
+        """Gaussian negative log-likelihood per element from the squared error, without ``log(2 pi) / 2`` (Eq. 5)."""
+        return 0.5 * logvar + 0.5 * sq_err * th.exp(-logvar)
+
     def loss(self, normalized_inputs: th.Tensor, targets: th.Tensor, loss_type: str = "nll") -> tuple[th.Tensor, th.Tensor]:
         """Training loss summed over members, and the per-member MSE. Shapes ``(M, B, in)``, ``(M, B, out)``."""
         mean, logvar = self(normalized_inputs)
@@ -286,7 +291,7 @@ class ProbabilisticEnsemble(nn.Module):
             # Eq. 2 (the 1/2 factor does not change the minimiser).
             return 0.5 * sq_err.mean(dim=(1, 2)).sum(), mse_per_member
         # Eq. 5: Gaussian NLL without constants, averaged over data and output dims, summed over members.
-        nll = (0.5 * logvar + 0.5 * sq_err * th.exp(-logvar)).mean(dim=(1, 2)).sum()
+        nll = self._nll_terms(logvar, sq_err).mean(dim=(1, 2)).sum()
         # PETS' small pull of the soft bounds towards each other keeps them tight around the data.
         bound_reg = 0.01 * (self.max_logvar.sum() - self.min_logvar.sum())
         return nll + bound_reg, mse_per_member
@@ -362,8 +367,10 @@ class ProbabilisticEnsemble(nn.Module):
         )
         targets = (th.as_tensor(targets_np, dtype=th.float32, device=device) - self.target_mean) / self.target_std
         train_idx_t = th.as_tensor(train_idx, device=device)
-        holdout_in = inputs[holdout_idx].unsqueeze(0).expand(self.ensemble_size, -1, -1)
-        holdout_out = targets[holdout_idx].unsqueeze(0).expand(self.ensemble_size, -1, -1)
+        # Early stopping and the report score the holdout split, or the training split when there is none.
+        eval_idx = holdout_idx if n_holdout > 0 else train_idx
+        eval_in = inputs[eval_idx].unsqueeze(0).expand(self.ensemble_size, -1, -1)
+        eval_out = targets[eval_idx].unsqueeze(0).expand(self.ensemble_size, -1, -1)
 
         n_train = len(train_idx)
         if bootstrap and self.ensemble_size > 1:
@@ -379,15 +386,10 @@ class ProbabilisticEnsemble(nn.Module):
         def holdout_scores() -> th.Tensor:
             """Per-member holdout score that early stopping and best-epoch selection minimise."""
             with th.no_grad():
-                if n_holdout == 0:
-                    eval_in = inputs[train_idx_t].unsqueeze(0).expand(self.ensemble_size, -1, -1)
-                    eval_out = targets[train_idx_t].unsqueeze(0).expand(self.ensemble_size, -1, -1)
-                else:
-                    eval_in, eval_out = holdout_in, holdout_out
                 if selection == "mse":
                     return self.loss(eval_in, eval_out, loss_type)[1]
                 mean, logvar = self(eval_in)
-                return (0.5 * logvar + 0.5 * (mean - eval_out) ** 2 * th.exp(-logvar)).mean(dim=(1, 2))
+                return self._nll_terms(logvar, (mean - eval_out) ** 2).mean(dim=(1, 2))
 
         best_scores = holdout_scores()
         best_state = copy.deepcopy(self.state_dict())
@@ -431,13 +433,12 @@ class ProbabilisticEnsemble(nn.Module):
         self.fitted.fill_(True)
 
         with th.no_grad():
-            eval_in = holdout_in if n_holdout > 0 else inputs[train_idx_t].unsqueeze(0).expand(self.ensemble_size, -1, -1)
-            eval_out = holdout_out if n_holdout > 0 else targets[train_idx_t].unsqueeze(0).expand(self.ensemble_size, -1, -1)
             # Reported in raw units (the standardised ones are only for training and early stopping).
             mean, logvar = self._destandardise(*self(eval_in))
-            eval_out = eval_out * self.target_std + self.target_mean
-            mse = float(((mean - eval_out) ** 2).mean())
-            nll = float((0.5 * logvar + 0.5 * (mean - eval_out) ** 2 * th.exp(-logvar) + 0.5 * math.log(2 * math.pi)).mean())
+            raw_out = eval_out * self.target_std + self.target_mean
+            sq_err = (mean - raw_out) ** 2
+            mse = float(sq_err.mean())
+            nll = float((self._nll_terms(logvar, sq_err) + 0.5 * math.log(2 * math.pi)).mean())
             epistemic = float(mean.std(dim=0, unbiased=False).mean()) if self.ensemble_size > 1 else 0.0
             aleatoric = float(th.exp(0.5 * logvar).mean())
         return FitReport(
