@@ -12,7 +12,7 @@ import sys
 import time
 import warnings
 import zipfile
-from typing import Any, ClassVar, TypeVar, cast
+from typing import Any, ClassVar, NamedTuple, TypeVar, cast
 
 import gymnasium as gym
 import numpy as np
@@ -37,6 +37,14 @@ __all__ = ["PSMPC", "MPC"]
 SelfPSMPC = TypeVar("SelfPSMPC", bound="PSMPC")
 EXPLORATIONS = ("thompson", "none")
 RELABEL_MODES = ("ensemble-mean", "member", "executed", "executed+ensemble-mean", "executed+member")
+
+
+class LabelChunk(NamedTuple):
+    """States of D' with the planner's actions there, made before actor fit number ``made_at``."""
+
+    made_at: int
+    states: np.ndarray
+    labels: np.ndarray
 
 
 def _env_id(env: GymEnv | str | None) -> str | None:
@@ -248,9 +256,7 @@ class PSMPC(BaseAlgorithm):
         self.label_max_age = label_max_age
         self._act_with = "planner"
         # The actor's data set D' with labels, in chunks tagged by the actor fit they were made before.
-        self._distill_states: list[np.ndarray] = []
-        self._distill_labels: list[np.ndarray] = []
-        self._distill_made_at: list[int] = []
+        self._distill_chunks: list[LabelChunk] = []
         self._actor_fits = 0
         self.env_id = env_id
         self._n_updates = 0
@@ -526,23 +532,19 @@ class PSMPC(BaseAlgorithm):
             self.logger.record("time/label_time_per_state", (time.perf_counter() - began) / len(states))
             self._add_labels(states, labels)
         if self.label_max_age is not None:
-            keep = [self._actor_fits - made < self.label_max_age for made in self._distill_made_at]
-            self._distill_states = [chunk for chunk, k in zip(self._distill_states, keep) if k]
-            self._distill_labels = [chunk for chunk, k in zip(self._distill_labels, keep) if k]
-            self._distill_made_at = [made for made, k in zip(self._distill_made_at, keep) if k]
+            max_age = self.label_max_age
+            self._distill_chunks = [c for c in self._distill_chunks if self._actor_fits - c.made_at < max_age]
         self._actor_fits += 1
-        if not self._distill_states:
+        if not self._distill_chunks:
             return
-        dataset_states = np.concatenate(self._distill_states)
-        dataset_labels = np.concatenate(self._distill_labels)
+        dataset_states = np.concatenate([c.states for c in self._distill_chunks])
+        dataset_labels = np.concatenate([c.labels for c in self._distill_chunks])
         nll = self.policy.actor.fit(dataset_states, dataset_labels, self.actor_epochs, self.actor_batch_size)
         self.logger.record("train/actor_nll", nll)
         self.logger.record("train/actor_dataset_size", len(dataset_states))
 
     def _add_labels(self, states: np.ndarray, labels: np.ndarray) -> None:
-        self._distill_states.append(states)
-        self._distill_labels.append(labels)
-        self._distill_made_at.append(self._actor_fits)
+        self._distill_chunks.append(LabelChunk(self._actor_fits, states, labels))
 
     @property
     def actor(self) -> ActorPolicy | None:
@@ -615,9 +617,7 @@ class PSMPC(BaseAlgorithm):
             *super()._excluded_save_params(),
             "replay_buffer",
             "_plan_state",
-            "_distill_states",
-            "_distill_labels",
-            "_distill_made_at",
+            "_distill_chunks",
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:

@@ -94,7 +94,7 @@ def test_distillation_trains_actor_inside_learn(distilled) -> None:
     # learning_starts=50 random steps and a fit; the rest of episode 1 (to step 200) is MPC, 200-400 the actor,
     # then refit + distil at 400, 400-600 MPC, 600-650 the actor. Each distillation labelled 8 more states.
     assert model._n_updates == 2
-    assert len(np.concatenate(model._distill_states)) == 8 * 2
+    assert len(np.concatenate([c.states for c in model._distill_chunks])) == 8 * 2
     assert model._actor_episodes_left.tolist() == [1]  # in an actor episode now
     env = gym.make("Pendulum-v1")
     model.act_with = "actor"
@@ -152,14 +152,14 @@ def test_executed_plus_member_labels_both_sources(tiny_kwargs) -> None:
     distill_kwargs = dict(distill=True, relabel="executed+member", label_states_per_iter=4, actor_epochs=2)
     model = PSMPC("MlpPolicy", "Pendulum-v1", seed=4, **distill_kwargs, **tiny_kwargs)
     model.learn(650)  # 50 random steps, then MPC / actor episodes of 200 steps
-    sizes = [len(states) for states in model._distill_states]
+    sizes = [len(c.states) for c in model._distill_chunks]
     executed = [i for i, n in enumerate(sizes) if n == 1]  # one executed planner action per step (n_envs=1)
     labelled = [i for i, n in enumerate(sizes) if n == 4]  # label_states_per_iter per actor fit
     assert len(executed) >= 200 and len(labelled) >= 2 and len(executed) + len(labelled) == len(sizes)
     data = model.replay_buffer.all_transitions()
     pairs = {(tuple(o), tuple(a)) for o, a in zip(data.obs.round(5), data.actions.round(5))}
     for i in executed[:50]:  # each executed label is the action stored for that state
-        state, label = model._distill_states[i][0], model._distill_labels[i][0]
+        state, label = model._distill_chunks[i].states[0], model._distill_chunks[i].labels[0]
         assert (tuple(state.round(5)), tuple(label.round(5))) in pairs
     with pytest.raises(ValueError, match="relabel"):
         PSMPC("MlpPolicy", "Pendulum-v1", distill=True, relabel="executed+bogus")
@@ -173,8 +173,8 @@ def test_label_max_age_keeps_only_recent_labels(tiny_kwargs) -> None:
     assert model._actor_fits >= 3
     # What is held now: the chunks kept at the last fit (all made just before it) plus the executed labels of the
     # MPC episode since, all tagged with the last fit's index or later.
-    assert min(model._distill_made_at) >= model._actor_fits - 1
-    kept = sum(len(s) for s, made in zip(model._distill_states, model._distill_made_at) if made == model._actor_fits - 1)
+    assert min(c.made_at for c in model._distill_chunks) >= model._actor_fits - 1
+    kept = sum(len(c.states) for c in model._distill_chunks if c.made_at == model._actor_fits - 1)
     assert kept == 200 + 4  # one MPC episode's executed actions and this fit's relabelled states
     with pytest.raises(ValueError, match="label_max_age"):
         PSMPC("MlpPolicy", "Pendulum-v1", distill=True, label_max_age=0)
