@@ -33,7 +33,11 @@ def collect(env: gym.Env, n: int, seed: int, rng: np.random.Generator) -> tuple[
         obs = next_obs
         if terminated or truncated:
             obs, _ = env.reset()
-    return (np.array(x, dtype=np.float32) for x in (obs_list, act_list, next_list))  # type: ignore[return-value]
+    return (
+        np.array(obs_list, dtype=np.float32),
+        np.array(act_list, dtype=np.float32),
+        np.array(next_list, dtype=np.float32),
+    )
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -37,7 +37,8 @@ InvertedPendulum-v5:
   # The env's reward is flat (1 per upright step): plan with a small cart-centring term (see rewards.py).
   reward_fn: inverted_pendulum_centered
   # Raw-delta model: with standardised deltas the pole fell in every evaluation (seed 0: 53 at 1,500 and 81 at
-  # 3,000 steps, 1000 with raw deltas; docs/benchmarks.md). The standardised fit over-estimated the velocity noise.
+  # 3,000 steps, 1000 with raw deltas; docs/benchmarks.md). Why is not established: the standardised fit predicts
+  # ~2x the velocity deltas' one-step error as noise (benchmarks/model_calibration.py).
   standardize_targets: false
   horizon: 15
   population_size: 200
