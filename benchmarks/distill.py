@@ -20,7 +20,7 @@ import time
 
 import numpy as np
 
-from sb3_psmpc.compare import RunSpec, read_csv, run_many, write_csv
+from sb3_psmpc.compare import RunSpec, read_earlier_results, run_many, write_csv
 
 BUDGETS = {"Pendulum-v1": 2_000, "InvertedPendulum-v5": 3_000, "Reacher-v5": 5_000, "sb3_psmpc/Arm7DoFReach-v0": 15_000}
 RANDOM_RETURN = {"Pendulum-v1": -1230.0, "InvertedPendulum-v5": 8.0, "Reacher-v5": -43.0}  # measured, see docs
@@ -111,7 +111,7 @@ def main(argv: list[str] | None = None) -> None:
             )
     # Runs of an earlier call into the same folder (other envs or seeds) are kept, not overwritten.
     this_call = {(spec.env_id, spec.seed) for spec in specs}
-    kept = [r for r in read_csv(csv_path) if (r.env_id, r.seed) not in this_call] if os.path.exists(csv_path) else []
+    kept = [r for r in read_earlier_results(args.out) if (r.env_id, r.seed) not in this_call]
     new_path = os.path.join(args.out, "results_new.csv")
     rows = kept + run_many(specs, args.workers, csv_path=new_path)
     write_csv(rows, csv_path)

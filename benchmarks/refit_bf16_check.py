@@ -2,8 +2,9 @@
 
     python benchmarks/refit_bf16_check.py --epochs 5 --repeats 2
 
-Same data shape as ``python -m sb3_psmpc.benchmark refit`` (10,000 transitions, obs 17, act 6, 5 members of 4x200),
-fixed random nonlinear dynamics; prints seconds and the holdout MSE/NLL of each variant. bf16 is not an option of
+The data and member loop of ``python -m sb3_psmpc.benchmark refit`` (10,000 transitions, obs 17, act 6, 5 members of
+4x200, fixed random nonlinear dynamics; here without per-dim observation scales, as when the docs' figures were
+made); prints seconds and the holdout MSE/NLL of each variant. bf16 is not an option of
 ``ProbabilisticEnsemble.fit``: this script wraps its loss in ``torch.autocast`` to measure what it would give.
 """
 
@@ -15,6 +16,7 @@ import time
 import numpy as np
 import torch as th
 
+from sb3_psmpc.benchmark import fit_member_loop, synthetic_transitions
 from sb3_psmpc.dynamics import ProbabilisticEnsemble
 
 
@@ -31,12 +33,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args(argv)
     th.set_num_threads(args.threads)
-    rng = np.random.default_rng(0)
     n, obs_dim, act_dim, hidden = 10_000, 17, 6, (200, 200, 200, 200)
-    obs = rng.normal(size=(n, obs_dim)).astype(np.float32)
-    act = rng.uniform(-1, 1, size=(n, act_dim)).astype(np.float32)
-    mix = rng.normal(scale=0.1, size=(obs_dim + act_dim, obs_dim)).astype(np.float32)
-    nxt = obs + np.tanh(np.concatenate([obs, act], 1) @ mix) + 0.01 * rng.normal(size=(n, obs_dim)).astype(np.float32)
+    obs, act, nxt = synthetic_transitions(n, obs_dim, act_dim, seed=0, obs_scales=False)
     fit_kwargs = dict(epochs=args.epochs, batch_size=256, patience=args.epochs + 1)
     for rep in range(args.repeats):
         for name, cls in (("batched fp32", ProbabilisticEnsemble), ("batched bf16 autocast", AutocastEnsemble)):
@@ -47,9 +45,7 @@ def main(argv: list[str] | None = None) -> None:
             seconds = time.perf_counter() - began
             print(f"{rep} {name}: {seconds:.2f} s, holdout MSE {report.holdout_mse:.5f}, NLL {report.holdout_nll:.3f}")
         began = time.perf_counter()
-        for member in range(5):
-            single = ProbabilisticEnsemble(obs_dim, act_dim, ensemble_size=1, hidden_sizes=hidden)
-            single.fit(obs, act, nxt, rng=np.random.default_rng(member), **fit_kwargs)  # type: ignore[arg-type]
+        fit_member_loop(obs, act, nxt, 5, hidden, seed=0, **fit_kwargs)
         print(f"{rep} loop of 5 single-member fp32 fits: {time.perf_counter() - began:.2f} s")
 
 

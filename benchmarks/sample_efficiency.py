@@ -15,7 +15,7 @@ import json
 import os
 import sys
 
-from sb3_psmpc.compare import RunSpec, plot, read_csv, run_many, summarize, write_csv
+from sb3_psmpc.compare import RunSpec, plot, read_earlier_results, run_many, summarize, write_csv
 
 # env id: (budget in env steps, PSMPC target mean return over seeds, each seed meeting it)
 TARGETS = {
@@ -57,13 +57,7 @@ def main(argv: list[str] | None = None) -> None:
 
     csv_path = os.path.join(args.out, "results.csv")
     # Rows of an earlier (cut-short) sweep into the same folder are kept; finished runs are not repeated.
-    previous_rows = [
-        r
-        for name in ("results.csv", "results_new.csv")
-        if os.path.exists(os.path.join(args.out, name))
-        for r in read_csv(os.path.join(args.out, name))
-    ]
-    previous = list({(r.algo, r.env_id, r.seed, r.timesteps): r for r in previous_rows}.values())
+    previous = read_earlier_results(args.out)
 
     def budget_of(env_id: str) -> int:
         return args.budget if args.budget is not None else TARGETS[env_id][0]

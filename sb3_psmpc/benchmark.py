@@ -37,7 +37,7 @@ import numpy as np
 import torch as th
 import torch.nn.functional as F
 
-from sb3_psmpc.dynamics import PlanningWeights, ProbabilisticEnsemble
+from sb3_psmpc.dynamics import FitReport, PlanningWeights, ProbabilisticEnsemble
 from sb3_psmpc.hyperparams import load_hyperparams
 from sb3_psmpc.planning import CEMOptimizer, Planner, TrajectoryEvaluator
 from sb3_psmpc.rewards import half_cheetah_reward
@@ -412,6 +412,43 @@ def plan_peak_memory(cfg: PlannerConfig, dtype: th.dtype = th.float32, n_envs: i
 
 
 # ------------------------------------------------------------------------------------------- refit
+def synthetic_transitions(
+    n: int, obs_dim: int, act_dim: int, seed: int, obs_scales: bool = True
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Random but learnable transitions for refit timings: ``next = obs + tanh([obs, act] A) + noise``.
+
+    :param obs_scales: give each observation dim its own scale in [0.1, 3] (as real states have)
+    :return: ``obs``, ``actions``, ``next_obs`` as float32 arrays
+    """
+    rng = np.random.default_rng(seed)
+    obs = rng.normal(size=(n, obs_dim)).astype(np.float32)
+    if obs_scales:
+        obs = obs * rng.uniform(0.1, 3.0, size=obs_dim).astype(np.float32)
+    actions = rng.uniform(-1, 1, size=(n, act_dim)).astype(np.float32)
+    mix = rng.normal(scale=0.1, size=(obs_dim + act_dim, obs_dim)).astype(np.float32)
+    next_obs = obs + np.tanh(np.concatenate([obs, actions], axis=1) @ mix)
+    next_obs = next_obs + 0.01 * rng.normal(size=(n, obs_dim)).astype(np.float32)
+    return obs, actions, next_obs
+
+
+def fit_member_loop(
+    obs: np.ndarray,
+    actions: np.ndarray,
+    next_obs: np.ndarray,
+    ensemble_size: int,
+    hidden_sizes: tuple[int, ...],
+    seed: int,
+    **fit_kwargs: Any,
+) -> list[FitReport]:
+    """The baseline the batched refit is measured against: ``ensemble_size`` single-member fits, one after another."""
+    reports = []
+    for m in range(ensemble_size):
+        th.manual_seed(seed + 1 + m)
+        single = ProbabilisticEnsemble(obs.shape[1], actions.shape[1], ensemble_size=1, hidden_sizes=hidden_sizes)
+        reports.append(single.fit(obs, actions, next_obs, rng=np.random.default_rng(seed + 1 + m), **fit_kwargs))
+    return reports
+
+
 def bench_refit(
     n_transitions: int = 10_000,
     epochs: int | None = None,
@@ -430,13 +467,7 @@ def bench_refit(
     hp = load_hyperparams("HalfCheetah-v5")
     epochs = int(hp.get("model_epochs", 20)) if epochs is None else epochs
     batch_size = int(hp.get("batch_size", 256)) if batch_size is None else batch_size
-    rng = np.random.default_rng(seed)
-    obs = rng.normal(size=(n_transitions, obs_dim)).astype(np.float32) * rng.uniform(0.1, 3.0, size=obs_dim).astype(np.float32)
-    actions = rng.uniform(-1, 1, size=(n_transitions, act_dim)).astype(np.float32)
-    # Random-ish but learnable dynamics: a fixed random linear map plus a nonlinearity and noise.
-    a = rng.normal(scale=0.1, size=(obs_dim + act_dim, obs_dim)).astype(np.float32)
-    x = np.concatenate([obs, actions], axis=1)
-    next_obs = obs + np.tanh(x @ a) + 0.01 * rng.normal(size=(n_transitions, obs_dim)).astype(np.float32)
+    obs, actions, next_obs = synthetic_transitions(n_transitions, obs_dim, act_dim, seed)
     fit_kwargs = dict(epochs=epochs, batch_size=batch_size, patience=epochs + 1)
 
     # Warm-up of both paths (Adam's first step, allocator, oneDNN/MKL handles) so neither pays one-off costs.
@@ -452,12 +483,7 @@ def bench_refit(
     t_batched = time.perf_counter() - start
 
     start = time.perf_counter()
-    loop_epochs = []
-    for m in range(ensemble_size):
-        th.manual_seed(seed + 1 + m)
-        single = ProbabilisticEnsemble(obs_dim, act_dim, ensemble_size=1, hidden_sizes=hidden_sizes)
-        r = single.fit(obs, actions, next_obs, rng=np.random.default_rng(seed + 1 + m), **fit_kwargs)  # type: ignore[arg-type]
-        loop_epochs.append(r.epochs)
+    loop_epochs = [r.epochs for r in fit_member_loop(obs, actions, next_obs, ensemble_size, hidden_sizes, seed, **fit_kwargs)]
     t_loop = time.perf_counter() - start
     return {
         "n_transitions": n_transitions,

@@ -283,6 +283,21 @@ def read_csv(path: str) -> list[EvalRow]:
         ]
 
 
+def read_earlier_results(out_dir: str) -> list[EvalRow]:
+    """The evaluations an earlier call wrote into ``out_dir``, one row per (algo, env, seed, timesteps).
+
+    ``results.csv`` is written when a call ends, ``results_new.csv`` as its runs finish, so a call that was cut
+    short left its finished runs only in the latter; where both hold a row, the later file's wins.
+    """
+    rows = [
+        row
+        for name in ("results.csv", "results_new.csv")
+        if os.path.exists(os.path.join(out_dir, name))
+        for row in read_csv(os.path.join(out_dir, name))
+    ]
+    return list({(r.algo, r.env_id, r.seed, r.timesteps): r for r in rows}.values())
+
+
 def summarize(rows: Sequence[EvalRow]) -> str:
     """Markdown table of the final evaluation of each (env, algo): mean and std over seeds, each seed, s/step."""
     final: dict[tuple[str, str], dict[int, EvalRow]] = {}

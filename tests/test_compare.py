@@ -95,3 +95,18 @@ def test_deterministic_episode_resets_the_plan_and_sums_reward_parts() -> None:
         assert set(episode.reward_parts) == {"reward_dist", "reward_ctrl"}
         assert sum(episode.reward_parts.values()) == pytest.approx(episode.episode_return, rel=1e-6)
         assert "reward_dist" in episode.last_info
+
+
+def test_read_earlier_results_keeps_a_cut_short_calls_runs(tmp_path) -> None:
+    from sb3_psmpc.compare import EvalRow, read_earlier_results, write_csv
+
+    finished = EvalRow("psmpc", "Pendulum-v1", 0, 2000, 10.0, -150.0, 5.0)
+    stale = EvalRow("psmpc", "Pendulum-v1", 1, 2000, 10.0, -900.0, 5.0)
+    rerun = EvalRow("psmpc", "Pendulum-v1", 1, 2000, 12.0, -160.0, 4.0)
+    cut_short = EvalRow("sac", "Pendulum-v1", 0, 1000, 3.0, -1200.0, 50.0)
+    write_csv([finished, stale], str(tmp_path / "results.csv"))
+    write_csv([rerun, cut_short], str(tmp_path / "results_new.csv"))
+    rows = read_earlier_results(str(tmp_path))
+    by_key = {(r.algo, r.seed, r.timesteps): r.eval_mean for r in rows}
+    assert by_key == {("psmpc", 0, 2000): -150.0, ("psmpc", 1, 2000): -160.0, ("sac", 0, 1000): -1200.0}
+    assert read_earlier_results(str(tmp_path / "missing")) == []
