@@ -19,11 +19,11 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from gymnasium.wrappers import FlattenObservation
-from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.base_class import BaseAlgorithm, maybe_make_env
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.preprocessing import is_image_space
-from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
+from stable_baselines3.common.save_util import load_from_pkl, load_from_zip_file, save_to_pkl
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 from stable_baselines3.common.utils import safe_mean
 from stable_baselines3.common.vec_env import VecEnv
@@ -641,25 +641,37 @@ class PSMPC(BaseAlgorithm):
     def load(  # type: ignore[override]
         cls: type[SelfPSMPC],
         path: str | pathlib.Path | io.BufferedIOBase,
-        env: GymEnv | None = None,
+        env: GymEnv | str | None = None,
         device: th.device | str = "auto",
         custom_objects: dict[str, Any] | None = None,
         print_system_info: bool = False,
         force_reset: bool = True,
         **kwargs: Any,
     ) -> SelfPSMPC:
-        """SB3's ``load``, turning a truncated or corrupt file into one clear error instead of a half-loaded model."""
+        """SB3's ``load``; a truncated or corrupt file is one clear error instead of a half-loaded model.
+
+        The file is read and checked first, on its own, so that only a broken file is reported as one: a wrong
+        ``env`` or a mismatched space raises SB3's own error. ``env`` may also be an env id, as in the constructor.
+        """
+        if isinstance(env, str):
+            env = maybe_make_env(env, verbose=0)
+        rewind = path.tell() if isinstance(path, io.IOBase) and path.seekable() else None
         with warnings.catch_warnings():
             # SB3 only warns when a pickled attribute cannot be restored; for us that is a broken file.
             warnings.filterwarnings("error", message="Could not deserialize object")
             try:
-                return super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
-            except (zipfile.BadZipFile, EOFError, RuntimeError, KeyError, UserWarning, ValueError, AssertionError) as error:
-                if isinstance(error, ValueError) and "space" in str(error).lower():
-                    raise  # a mismatched env is the user's error, not a corrupt file
+                data, params, _ = load_from_zip_file(path, custom_objects=custom_objects, device="cpu")
+                if data is None or "policy" not in params:
+                    raise KeyError("the model data or the policy weights are missing")
+            except (zipfile.BadZipFile, EOFError, RuntimeError, KeyError, UserWarning, ValueError, OSError) as error:
+                if isinstance(error, FileNotFoundError):
+                    raise
                 raise ValueError(
                     f"Could not load a {cls.__name__} model from {path!r}: the file is truncated or corrupt ({error})"
                 ) from error
+        if rewind is not None:
+            cast(io.IOBase, path).seek(rewind)
+        return super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
 
 
 class MPC(PSMPC):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import zipfile
 
 import gymnasium as gym
@@ -86,6 +87,28 @@ def test_truncated_save_file(saved_model) -> None:
     saved_model.write_bytes(data[: len(data) // 2])
     with pytest.raises(ValueError, match="truncated or corrupt|zip"):
         PSMPC.load(saved_model)
+
+
+def test_a_wrong_env_is_not_called_a_corrupt_file(saved_model) -> None:
+    # The file is fine: the error must name the env, not blame the file.
+    with pytest.raises(ValueError) as excinfo:
+        PSMPC.load(saved_model, env=object())
+    assert "corrupt" not in str(excinfo.value)
+    with pytest.raises(ValueError, match="[Ss]pace"):
+        PSMPC.load(saved_model, env="MountainCarContinuous-v0")
+
+
+def test_load_from_an_env_id_and_from_a_file_object(saved_model) -> None:
+    reference = PSMPC.load(saved_model)
+    obs = np.array([0.3, -0.9, 0.5], dtype=np.float32)
+    expected, _ = reference.predict(obs, deterministic=True)
+    by_id = PSMPC.load(saved_model, env="Pendulum-v1")
+    assert by_id.get_env() is not None and by_id.get_env().num_envs == 1
+    with open(saved_model, "rb") as f:
+        from_file = PSMPC.load(io.BytesIO(f.read()))
+    for model in (by_id, from_file):
+        action, _ = model.predict(obs, deterministic=True)
+        np.testing.assert_array_equal(action, expected)
 
 
 def rewrite_zip(src_path, dst_path, edit) -> None:
