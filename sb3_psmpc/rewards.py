@@ -69,14 +69,17 @@ def inverted_pendulum_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Ten
 
 
 def inverted_pendulum_centered_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
-    """A *planning* reward for InvertedPendulum-v5: the env's reward minus ``0.1 x_cart^2``.
+    """A *planning* reward for InvertedPendulum-v5: the env's reward minus ``0.1 x_cart^2 + 0.1 v_cart^2``.
 
     The env pays 1 per upright step whatever the cart does, so every candidate that keeps the pole up within the
     horizon ties, and the plan wanders: measured here (seed 0, YAML config), the cart drifted onto its rail at
-    x = 1 and the pole fell after 71-183 steps although the model was accurate. The small centring term breaks
-    the ties and costs less over the horizon than one fallen step. Evaluation still uses the env's reward.
+    x = 1 and the pole fell after 71-183 steps although the model was accurate. The position term alone did not
+    stop a slow drift: a model that predicted the cart to within 0.002 per step still planned it onto the rail in
+    65 steps (returns 70 and 78); with the velocity term the same model balanced 1000 of 1000 steps in both
+    episodes (docs/benchmarks.md). Both terms cost less over the horizon than one fallen step. Evaluation still
+    uses the env's reward.
     """
-    return inverted_pendulum_reward(obs, action, next_obs) - 0.1 * next_obs[:, 0] ** 2
+    return inverted_pendulum_reward(obs, action, next_obs) - 0.1 * next_obs[:, 0] ** 2 - 0.1 * next_obs[:, 2] ** 2
 
 
 def reacher_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:

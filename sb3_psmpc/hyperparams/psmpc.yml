@@ -34,7 +34,7 @@ MountainCarContinuous-v0:
 InvertedPendulum-v5:
   n_timesteps: 3000
   policy: MlpPolicy
-  # The env's reward is flat (1 per upright step): plan with a small cart-centring term (see rewards.py).
+  # The env's reward is flat (1 per upright step): plan with small cart position and velocity terms (see rewards.py).
   reward_fn: inverted_pendulum_centered
   # Raw-delta model: with standardised deltas the pole fell in every evaluation (seed 0: 53 at 1,500 and 81 at
   # 3,000 steps, 1000 with raw deltas; docs/benchmarks.md). Why is not established: the standardised fit predicts
