@@ -1,0 +1,88 @@
+"""Why InvertedPendulum's planner lost the pole under distillation: the planning reward, not the model.
+
+    python benchmarks/ip_planning_reward.py --out results/ip_planning_reward --max-steps 1000
+
+Trains PSMPC on InvertedPendulum-v5 as ``benchmarks/distill.py`` did (seed 0, YAML config, distillation with the
+tuned settings) unless ``--out`` already holds the saved model, then plans with that one model under several
+centring terms ``-w_x x_cart^2 - w_v v_cart^2`` added to the env's reward, and prints each variant's returns on the
+same deterministic episodes (env seeded 1000), with the largest one-step error of the model's cart prediction (x
+and its velocity, away from the rail at |x| = 1) along the first episode: is the model wrong, or the plan?
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+
+from sb3_psmpc import PSMPC, load_hyperparams
+from sb3_psmpc.rewards import inverted_pendulum_reward
+
+ENV_ID = "InvertedPendulum-v5"
+DISTILL = {
+    "distill": True,
+    "relabel": "executed+member",
+    "actor_epochs": 100,
+    "label_max_age": 2,
+    "label_states_per_iter": 400,
+}
+
+
+def centring_reward(w_x: float, w_v: float):  # type: ignore[no-untyped-def]
+    def reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+        return inverted_pendulum_reward(obs, action, next_obs) - w_x * next_obs[:, 0] ** 2 - w_v * next_obs[:, 2] ** 2
+
+    return reward
+
+
+def run_episode(model: PSMPC, env: gym.Env) -> tuple[float, float]:
+    """One deterministic episode: its return and the largest one-step error of the predicted cart x and velocity."""
+    obs, _ = env.reset()
+    state, start, done, total, worst = None, True, False, 0.0, 0.0
+    while not done:
+        action, state = model.predict(obs, state=state, episode_start=np.array([start]), deterministic=True)
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        with th.no_grad():
+            mean, _ = model.policy.ensemble.predict(
+                th.as_tensor(obs[None], dtype=th.float32), th.as_tensor(np.atleast_2d(action), dtype=th.float32)
+            )
+        predicted = mean[:, 0, : len(obs)].mean(dim=0).numpy()
+        if max(abs(obs[0]), abs(next_obs[0])) < 0.95:  # the rail's contact at |x| = 1 is no fault of the plan
+            worst = max(worst, float(np.abs(predicted - (next_obs - obs))[[0, 2]].max()))
+        start, done, total, obs = False, terminated or truncated, total + float(reward), next_obs
+    return total, worst
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", default="results/ip_planning_reward")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--weights", nargs="+", default=["0.1,0", "0.1,0.1"], help="w_x,w_v pairs")
+    parser.add_argument("--episodes", type=int, default=2)
+    parser.add_argument("--max-steps", type=int, default=1000)
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args(argv)
+    th.set_num_threads(args.threads)
+    os.makedirs(args.out, exist_ok=True)
+    path = os.path.join(args.out, f"model_s{args.seed}")
+    if not os.path.exists(path + ".zip"):
+        kwargs = {**load_hyperparams(ENV_ID), **DISTILL, "reward_fn": centring_reward(0.1, 0.0), "seed": args.seed}
+        print("training:", json.dumps({k: v for k, v in kwargs.items() if k != "reward_fn"}), "reward -0.1 x^2")
+        PSMPC("MlpPolicy", ENV_ID, **kwargs).learn(3000).save(path)
+    model = PSMPC.load(path, env=gym.make(ENV_ID))
+    for pair in args.weights:
+        w_x, w_v = (float(w) for w in pair.split(","))
+        model.policy.evaluator.reward_fn = centring_reward(w_x, w_v)
+        env = gym.make(ENV_ID, max_episode_steps=args.max_steps)
+        env.reset(seed=1000)
+        results = [run_episode(model, env) for _ in range(args.episodes)]
+        returns = [r for r, _ in results]
+        print(f"w_x {w_x:g}, w_v {w_v:g}: returns {returns}, largest one-step cart error {results[0][1]:.4f}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
