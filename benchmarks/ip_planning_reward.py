@@ -2,11 +2,13 @@
 
     python benchmarks/ip_planning_reward.py --out results/ip_planning_reward --max-steps 1000
 
-Trains PSMPC on InvertedPendulum-v5 as ``benchmarks/distill.py`` did (seed 0, YAML config, distillation with the
-tuned settings) unless ``--out`` already holds the saved model, then plans with that one model under several
-centring terms ``-w_x x_cart^2 - w_v v_cart^2`` added to the env's reward, and prints each variant's returns on the
-same deterministic episodes (env seeded 1000), with the largest one-step error of the model's cart prediction (x
-and its velocity, away from the rail at |x| = 1) along the first episode: is the model wrong, or the plan?
+Trains PSMPC on InvertedPendulum-v5 with ``benchmarks/distill.py``'s settings (seed 0, YAML config with the old
+position-only centring term, the tuned distillation options; not the same model, since there are no interleaved
+evaluations here) unless ``--out`` already holds the saved model, then plans with that one model under several
+centring terms ``-w_x x_cart^2 - w_v v_cart^2`` (``0.1,0.1`` is the YAML's ``inverted_pendulum_centered``) added to
+the env's reward, and prints each variant's returns on the same deterministic episodes (env seeded 1000), with the
+largest one-step error of the model's cart prediction (x and its velocity, away from the rail at |x| = 1) along the
+first episode: is the model wrong, or the plan?
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import numpy as np
 import torch as th
 
 from sb3_psmpc import PSMPC, load_hyperparams
+from sb3_psmpc.compare import deterministic_episode
 from sb3_psmpc.rewards import inverted_pendulum_reward
 
 ENV_ID = "InvertedPendulum-v5"
@@ -41,20 +44,20 @@ def centring_reward(w_x: float, w_v: float):  # type: ignore[no-untyped-def]
 
 def run_episode(model: PSMPC, env: gym.Env) -> tuple[float, float]:
     """One deterministic episode: its return and the largest one-step error of the predicted cart x and velocity."""
-    obs, _ = env.reset()
-    state, start, done, total, worst = None, True, False, 0.0, 0.0
-    while not done:
-        action, state = model.predict(obs, state=state, episode_start=np.array([start]), deterministic=True)
-        next_obs, reward, terminated, truncated, _ = env.step(action)
+    worst = [0.0]
+
+    def check(obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray, terminated: bool) -> None:
+        if max(abs(obs[0]), abs(next_obs[0])) >= 0.95:
+            return  # the rail's contact at |x| = 1 is no fault of the plan
         with th.no_grad():
             mean, _ = model.policy.ensemble.predict(
                 th.as_tensor(obs[None], dtype=th.float32), th.as_tensor(np.atleast_2d(action), dtype=th.float32)
             )
         predicted = mean[:, 0, : len(obs)].mean(dim=0).numpy()
-        if max(abs(obs[0]), abs(next_obs[0])) < 0.95:  # the rail's contact at |x| = 1 is no fault of the plan
-            worst = max(worst, float(np.abs(predicted - (next_obs - obs))[[0, 2]].max()))
-        start, done, total, obs = False, terminated or truncated, total + float(reward), next_obs
-    return total, worst
+        worst[0] = max(worst[0], float(np.abs(predicted - (next_obs - obs))[[0, 2]].max()))
+
+    result = deterministic_episode(model, env, on_step=check)
+    return result.episode_return, worst[0]
 
 
 def main(argv: list[str] | None = None) -> None:

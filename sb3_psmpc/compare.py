@@ -14,7 +14,7 @@ import csv
 import json
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from typing import Any
@@ -92,11 +92,16 @@ class EpisodeResult:
     reward_parts: dict[str, float]
 
 
-def deterministic_episode(model: Any, env: Any) -> EpisodeResult:
+def deterministic_episode(
+    model: Any, env: Any, on_step: Callable[[np.ndarray, np.ndarray, np.ndarray, bool], None] | None = None
+) -> EpisodeResult:
     """Run one deterministic episode of ``model`` on a (non-vectorised) gymnasium ``env``, from its next reset.
 
     ``episode_start`` is passed as SB3's ``evaluate_policy`` passes it, so the planner starts each episode with a
     fresh plan; the env is reset here without a seed (seed it once beforehand for a reproducible sequence).
+
+    :param on_step: called after every step with ``(obs, action, next_obs, terminated)``, e.g. to check a model's
+        predictions along the way
     """
     obs, _ = env.reset()
     state, start, done = None, True, False
@@ -104,7 +109,10 @@ def deterministic_episode(model: Any, env: Any) -> EpisodeResult:
     parts: dict[str, float] = {}
     while not done:
         action, state = model.predict(obs, state=state, episode_start=np.array([start]), deterministic=True)
-        obs, reward, terminated, truncated, info = env.step(action)
+        next_obs, reward, terminated, truncated, info = env.step(action)
+        if on_step is not None:
+            on_step(obs, action, next_obs, terminated)
+        obs = next_obs
         start, done, steps, total = False, terminated or truncated, steps + 1, total + float(reward)
         for key, value in info.items():
             if key.startswith("reward_"):
@@ -284,18 +292,20 @@ def read_csv(path: str) -> list[EvalRow]:
 
 
 def read_earlier_results(out_dir: str) -> list[EvalRow]:
-    """The evaluations an earlier call wrote into ``out_dir``, one row per (algo, env, seed, timesteps).
+    """The evaluations an earlier call wrote into ``out_dir``, each run (algo, env, seed) whole from one file.
 
     ``results.csv`` is written when a call ends, ``results_new.csv`` as its runs finish, so a call that was cut
-    short left its finished runs only in the latter; where both hold a row, the later file's wins.
+    short left its finished runs only in the latter; a run found in both is taken from ``results_new.csv`` alone,
+    so that two runs of the same seed (say, with different evaluation points) are never mixed.
     """
-    rows = [
-        row
-        for name in ("results.csv", "results_new.csv")
-        if os.path.exists(os.path.join(out_dir, name))
-        for row in read_csv(os.path.join(out_dir, name))
-    ]
-    return list({(r.algo, r.env_id, r.seed, r.timesteps): r for r in rows}.values())
+
+    def read(name: str) -> list[EvalRow]:
+        path = os.path.join(out_dir, name)
+        return read_csv(path) if os.path.exists(path) else []
+
+    newer = read("results_new.csv")
+    rerun = {(r.algo, r.env_id, r.seed) for r in newer}
+    return [r for r in read("results.csv") if (r.algo, r.env_id, r.seed) not in rerun] + newer
 
 
 def summarize(rows: Sequence[EvalRow]) -> str:

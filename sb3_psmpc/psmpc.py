@@ -134,6 +134,8 @@ class PSMPC(BaseAlgorithm):
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": MPCPolicy}
+    #: State dicts every save file holds (the actor's optimizer is added when distilling); ``load`` checks them.
+    _SAVED_STATE_DICTS: ClassVar[tuple[str, ...]] = ("policy", "policy.model_optimizer")
     policy: MPCPolicy
     policy_class: type[MPCPolicy]
     replay_buffer: TransitionBuffer
@@ -622,7 +624,7 @@ class PSMPC(BaseAlgorithm):
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         # The policy's state dict holds every weight: ensemble members, logvar bounds, input normaliser, actor.
-        names = ["policy", "policy.model_optimizer"]
+        names = list(self._SAVED_STATE_DICTS)
         if self.policy.actor is not None:
             names.append("policy.actor.optimizer")
         return names, []
@@ -651,21 +653,26 @@ class PSMPC(BaseAlgorithm):
         """SB3's ``load``; a truncated or corrupt file is one clear error instead of a half-loaded model.
 
         The file is read and checked first, on its own, so that only a broken file is reported as one: a wrong
-        ``env`` or a mismatched space raises SB3's own error. ``env`` may also be an env id, as in the constructor.
+        ``env`` or a mismatched space raises SB3's own error. ``env`` may also be an env id, and a GoalEnv is
+        flattened, as in the constructor.
         """
         if isinstance(env, str):
             env = maybe_make_env(env, verbose=0)
+        if isinstance(env, gym.Env) and is_goal_space(env.observation_space):
+            env = FlattenObservation(env)
         rewind = path.tell() if isinstance(path, io.IOBase) and path.seekable() else None
         with warnings.catch_warnings():
             # SB3 only warns when a pickled attribute cannot be restored; for us that is a broken file.
             warnings.filterwarnings("error", message="Could not deserialize object")
             try:
                 data, params, _ = load_from_zip_file(path, custom_objects=custom_objects, device="cpu")
-                if data is None or "policy" not in params:
-                    raise KeyError("the model data or the policy weights are missing")
+                missing = [key for key in ("policy_class", "observation_space", "action_space") if key not in (data or {})]
+                missing += [name for name in cls._SAVED_STATE_DICTS if name not in params]
+                if missing:
+                    raise KeyError(f"missing from the file: {missing}")
+            except (FileNotFoundError, IsADirectoryError, PermissionError):
+                raise  # the path is wrong, not the file
             except (zipfile.BadZipFile, EOFError, RuntimeError, KeyError, UserWarning, ValueError, OSError) as error:
-                if isinstance(error, FileNotFoundError):
-                    raise
                 raise ValueError(
                     f"Could not load a {cls.__name__} model from {path!r}: the file is truncated or corrupt ({error})"
                 ) from error

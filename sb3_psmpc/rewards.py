@@ -69,7 +69,7 @@ def inverted_pendulum_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Ten
 
 
 def inverted_pendulum_centered_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
-    """A *planning* reward for InvertedPendulum-v5: the env's reward minus ``0.1 x_cart^2 + 0.1 v_cart^2``.
+    """A *planning* reward for InvertedPendulum-v5: the env's reward minus ``(0.1 x_cart^2 + 0.1 v_cart^2)``.
 
     The env pays 1 per upright step whatever the cart does, so every candidate that keeps the pole up within the
     horizon ties, and the plan wanders: measured here (seed 0, YAML config), the cart drifted onto its rail at

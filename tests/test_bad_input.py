@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import json
 import zipfile
 
 import gymnasium as gym
@@ -96,6 +97,33 @@ def test_a_wrong_env_is_not_called_a_corrupt_file(saved_model) -> None:
     assert "corrupt" not in str(excinfo.value)
     with pytest.raises(ValueError, match="[Ss]pace"):
         PSMPC.load(saved_model, env="MountainCarContinuous-v0")
+
+
+def test_a_wrong_path_is_not_called_a_corrupt_file(tmp_path) -> None:
+    with pytest.raises(FileNotFoundError):
+        PSMPC.load(tmp_path / "no_such_model.zip")
+    (tmp_path / "a_folder.zip").mkdir()
+    with pytest.raises(IsADirectoryError):
+        PSMPC.load(tmp_path / "a_folder.zip")
+
+
+def test_missing_optimizer_or_spaces_is_a_corrupt_file(saved_model, tmp_path) -> None:
+    no_optimizer = tmp_path / "no_optimizer.zip"
+    rewrite_zip(saved_model, no_optimizer, lambda name, data: None if name == "policy.model_optimizer.pth" else data)
+    with pytest.raises(ValueError, match=r"truncated or corrupt .*policy\.model_optimizer"):
+        PSMPC.load(no_optimizer)
+
+    def drop_space(name: str, payload: bytes) -> bytes:
+        if name != "data":
+            return payload
+        data = json.loads(payload)
+        del data["observation_space"]
+        return json.dumps(data).encode()
+
+    no_space = tmp_path / "no_space.zip"
+    rewrite_zip(saved_model, no_space, drop_space)
+    with pytest.raises(ValueError, match=r"truncated or corrupt .*observation_space"):
+        PSMPC.load(no_space)
 
 
 def test_load_from_an_env_id_and_from_a_file_object(saved_model) -> None:

@@ -101,12 +101,14 @@ def test_read_earlier_results_keeps_a_cut_short_calls_runs(tmp_path) -> None:
     from sb3_psmpc.compare import EvalRow, read_earlier_results, write_csv
 
     finished = EvalRow("psmpc", "Pendulum-v1", 0, 2000, 10.0, -150.0, 5.0)
+    stale_half = EvalRow("psmpc", "Pendulum-v1", 1, 1000, 5.0, -1000.0, 5.0)
     stale = EvalRow("psmpc", "Pendulum-v1", 1, 2000, 10.0, -900.0, 5.0)
-    rerun = EvalRow("psmpc", "Pendulum-v1", 1, 2000, 12.0, -160.0, 4.0)
+    rerun = EvalRow("psmpc", "Pendulum-v1", 1, 2000, 12.0, -160.0, 4.0)  # the same seed again, one evaluation only
     cut_short = EvalRow("sac", "Pendulum-v1", 0, 1000, 3.0, -1200.0, 50.0)
-    write_csv([finished, stale], str(tmp_path / "results.csv"))
+    write_csv([finished, stale_half, stale], str(tmp_path / "results.csv"))
     write_csv([rerun, cut_short], str(tmp_path / "results_new.csv"))
     rows = read_earlier_results(str(tmp_path))
     by_key = {(r.algo, r.seed, r.timesteps): r.eval_mean for r in rows}
+    # Seed 1 comes whole from the newer call: its old 1,000-step row is not mixed with the rerun.
     assert by_key == {("psmpc", 0, 2000): -150.0, ("psmpc", 1, 2000): -160.0, ("sac", 0, 1000): -1200.0}
     assert read_earlier_results(str(tmp_path / "missing")) == []

@@ -54,3 +54,16 @@ def test_desired_goal_is_frozen_in_planning(tiny_kwargs) -> None:
     layout = model._goal_layout
     goal = layout["desired_goal"]
     assert model.policy.evaluator.frozen_dims == list(range(goal.start, goal.stop))
+
+
+def test_load_with_a_goal_env_flattens_it_as_the_constructor_does(tiny_kwargs, tmp_path) -> None:
+    model = PSMPC("MlpPolicy", ENV_ID, seed=0, **tiny_kwargs)
+    model.learn(60)
+    model.save(tmp_path / "fetch")
+    obs, _ = gym.make(ENV_ID).reset(seed=3)
+    expected, _ = model.predict(obs, deterministic=True)
+    for env in (ENV_ID, gym.make(ENV_ID)):
+        loaded = PSMPC.load(tmp_path / "fetch", env=env)
+        assert loaded.get_env() is not None and loaded.observation_space.shape == (16,)
+        action, _ = loaded.predict(obs, deterministic=True)
+        np.testing.assert_allclose(action, expected, atol=1e-6)
