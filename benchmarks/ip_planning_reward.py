@@ -67,6 +67,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--weights", nargs="+", default=["0.1,0", "0.1,0.1"], help="w_x,w_v pairs")
     parser.add_argument("--episodes", type=int, default=2)
     parser.add_argument("--max-steps", type=int, default=1000)
+    parser.add_argument("--horizon", type=int, default=None, help="plan with this horizon instead of the trained model's")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args(argv)
     th.set_num_threads(args.threads)
@@ -77,6 +78,8 @@ def main(argv: list[str] | None = None) -> None:
         print("training:", json.dumps({k: v for k, v in kwargs.items() if k != "reward_fn"}), "reward -0.1 x^2")
         PSMPC("MlpPolicy", ENV_ID, **kwargs).learn(3000).save(path)
     model = PSMPC.load(path, env=gym.make(ENV_ID))
+    if args.horizon is not None:
+        model.policy.planner.horizon = args.horizon
     for pair in args.weights:
         w_x, w_v = (float(w) for w in pair.split(","))
         model.policy.evaluator.reward_fn = centring_reward(w_x, w_v)
@@ -84,7 +87,7 @@ def main(argv: list[str] | None = None) -> None:
         env.reset(seed=1000)
         results = [run_episode(model, env) for _ in range(args.episodes)]
         returns = [r for r, _ in results]
-        print(f"w_x {w_x:g}, w_v {w_v:g}: returns {returns}, largest one-step cart error {results[0][1]:.4f}", flush=True)
+        print(f"horizon {model.policy.planner.horizon}, w_x {w_x:g}, w_v {w_v:g}: returns {returns}, largest one-step cart error {results[0][1]:.4f}", flush=True)
 
 
 if __name__ == "__main__":

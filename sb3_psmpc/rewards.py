@@ -74,10 +74,10 @@ def inverted_pendulum_centered_reward(obs: th.Tensor, action: th.Tensor, next_ob
     The env pays 1 per upright step whatever the cart does, so every candidate that keeps the pole up within the
     horizon ties, and the plan wanders: measured here (seed 0, YAML config), the cart drifted onto its rail at
     x = 1 and the pole fell after 71-183 steps although the model was accurate. The position term alone did not
-    stop a slow drift: a model whose one-step error of the cart's position and velocity stayed below 0.02 still
-    planned the cart onto the rail in 65 steps (returns 70 and 78); with the velocity term the same model balanced
-    1000 of 1000 steps in both episodes (``benchmarks/ip_planning_reward.py``, docs/benchmarks.md). Both terms
-    cost less over the horizon than one fallen step. Evaluation still uses the env's reward.
+    stop a slow drift: models whose one-step error of the cart's position and velocity stayed below 0.02 still
+    planned the cart onto the rail (``benchmarks/ip_planning_reward.py``, docs/benchmarks.md). With the velocity
+    term and the YAML's horizon of 30 both failing models balanced to the end of their episodes. Both terms
+    stay per step well below the 1 a fallen pole loses. Evaluation still uses the env's reward.
     """
     return inverted_pendulum_reward(obs, action, next_obs) - 0.1 * next_obs[:, 0] ** 2 - 0.1 * next_obs[:, 2] ** 2
 

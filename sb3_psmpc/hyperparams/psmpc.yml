@@ -40,7 +40,9 @@ InvertedPendulum-v5:
   # 3,000 steps, 1000 with raw deltas; docs/benchmarks.md). Why is not established: the standardised fit predicts
   # ~2x the velocity deltas' one-step error as noise (benchmarks/model_calibration.py).
   standardize_targets: false
-  horizon: 15
+  # Horizon 15 (0.6 s) let accurate models plan the cart onto its rail, whatever the centring weights; 30 with
+  # both centring terms balanced both failing models 500/500 (benchmarks/ip_planning_reward.py, docs/benchmarks.md).
+  horizon: 30
   population_size: 200
   num_elites: 20
   cem_iterations: 3
