@@ -2,13 +2,13 @@
 
     python benchmarks/ip_planning_reward.py --out results/ip_planning_reward --max-steps 1000
 
-Trains PSMPC on InvertedPendulum-v5 with ``benchmarks/distill.py``'s settings (seed 0, YAML config with the old
-position-only centring term, the tuned distillation options; not the same model, since there are no interleaved
-evaluations here) unless ``--out`` already holds the saved model, then plans with that one model under several
-centring terms ``-w_x x_cart^2 - w_v v_cart^2`` (``0.1,0.1`` is the YAML's ``inverted_pendulum_centered``) added to
-the env's reward, and prints each variant's returns on the same deterministic episodes (env seeded 1000), with the
-largest one-step error of the model's cart prediction (x and its velocity, away from the rail at |x| = 1) along the
-first episode: is the model wrong, or the plan?
+Trains PSMPC on InvertedPendulum-v5 with ``benchmarks/distill.py``'s settings (seed 0, YAML config, the tuned
+distillation options; not the same model as the harness's, since there are no interleaved evaluations here) unless
+``--out`` already holds the saved model, then plans with that one model under several centring terms
+``-w_x x_cart^2 - w_v v_cart^2`` (``0.1,0`` is the YAML's ``inverted_pendulum_centered``) added to the env's reward,
+and prints each variant's returns on the same deterministic episodes (env seeded 1000), with the largest one-step
+error of the model's cart prediction (x and its velocity, away from the rail at |x| = 1) along the first episode:
+is the model wrong, or the plan?
 """
 
 from __future__ import annotations
@@ -74,8 +74,8 @@ def main(argv: list[str] | None = None) -> None:
     os.makedirs(args.out, exist_ok=True)
     path = os.path.join(args.out, f"model_s{args.seed}")
     if not os.path.exists(path + ".zip"):
-        kwargs = {**load_hyperparams(ENV_ID), **DISTILL, "reward_fn": centring_reward(0.1, 0.0), "seed": args.seed}
-        print("training:", json.dumps({k: v for k, v in kwargs.items() if k != "reward_fn"}), "reward -0.1 x^2")
+        kwargs = {**load_hyperparams(ENV_ID), **DISTILL, "seed": args.seed}
+        print("training:", json.dumps(kwargs))
         PSMPC("MlpPolicy", ENV_ID, **kwargs).learn(3000).save(path)
     model = PSMPC.load(path, env=gym.make(ENV_ID))
     if args.horizon is not None:
@@ -87,7 +87,10 @@ def main(argv: list[str] | None = None) -> None:
         env.reset(seed=1000)
         results = [run_episode(model, env) for _ in range(args.episodes)]
         returns = [r for r, _ in results]
-        print(f"horizon {model.policy.planner.horizon}, w_x {w_x:g}, w_v {w_v:g}: returns {returns}, largest one-step cart error {results[0][1]:.4f}", flush=True)
+        horizon = model.policy.planner.horizon
+        print(
+            f"horizon {horizon}, w_x {w_x:g}, w_v {w_v:g}: returns {returns}, largest one-step cart error {results[0][1]:.4f}"
+        )
 
 
 if __name__ == "__main__":

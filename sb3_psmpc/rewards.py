@@ -69,17 +69,17 @@ def inverted_pendulum_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Ten
 
 
 def inverted_pendulum_centered_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
-    """A *planning* reward for InvertedPendulum-v5: the env's reward minus ``(0.1 x_cart^2 + 0.1 v_cart^2)``.
+    """A *planning* reward for InvertedPendulum-v5: the env's reward minus ``0.1 x_cart^2``.
 
     The env pays 1 per upright step whatever the cart does, so every candidate that keeps the pole up within the
     horizon ties, and the plan wanders: measured here (seed 0, YAML config), the cart drifted onto its rail at
-    x = 1 and the pole fell after 71-183 steps although the model was accurate. The position term alone did not
-    stop a slow drift: models whose one-step error of the cart's position and velocity stayed below 0.02 still
-    planned the cart onto the rail (``benchmarks/ip_planning_reward.py``, docs/benchmarks.md). With the velocity
-    term and the YAML's horizon of 30 both failing models balanced to the end of their episodes. Both terms
-    stay per step well below the 1 a fallen pole loses. Evaluation still uses the env's reward.
+    x = 1 and the pole fell after 71-183 steps although the model was accurate. The small centring term breaks
+    the ties and costs less over the horizon than one fallen step. It does not stop every slow drift: models whose
+    one-step cart error stayed below 0.02 still planned the cart onto the rail; a cart-velocity term and a longer
+    horizon rescued those models but not a fresh 3-seed sweep (``benchmarks/ip_planning_reward.py``,
+    docs/benchmarks.md, fourth session). Evaluation still uses the env's reward.
     """
-    return inverted_pendulum_reward(obs, action, next_obs) - 0.1 * next_obs[:, 0] ** 2 - 0.1 * next_obs[:, 2] ** 2
+    return inverted_pendulum_reward(obs, action, next_obs) - 0.1 * next_obs[:, 0] ** 2
 
 
 def reacher_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:

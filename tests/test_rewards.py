@@ -86,11 +86,11 @@ def test_planning_reward_by_name() -> None:
     from sb3_psmpc.rewards import inverted_pendulum_centered_reward, inverted_pendulum_reward, resolve_reward_fn
 
     assert resolve_reward_fn("inverted_pendulum_centered") is inverted_pendulum_centered_reward
-    # Cart position 0.5, then a fallen pole, then cart velocity -1 (obs: x, angle, x velocity, angular velocity).
+    # Cart position 0.5, then a fallen pole, then a moving cart (obs: x, angle, x velocity, angular velocity).
     obs = th.tensor([[0.5, 0.0, 0.0, 0.0], [0.0, 0.3, 0.0, 0.0], [0.0, 0.0, -1.0, 0.7]])
     act = th.zeros(3, 1)
     shaped = inverted_pendulum_centered_reward(obs, act, obs)
-    expected = inverted_pendulum_reward(obs, act, obs).numpy() - [0.025, 0.0, 0.1]
+    expected = inverted_pendulum_reward(obs, act, obs).numpy() - [0.025, 0.0, 0.0]
     np.testing.assert_allclose(shaped.numpy(), expected, rtol=1e-6)
     model = PSMPC(
         "MlpPolicy",

@@ -34,15 +34,16 @@ MountainCarContinuous-v0:
 InvertedPendulum-v5:
   n_timesteps: 3000
   policy: MlpPolicy
-  # The env's reward is flat (1 per upright step): plan with small cart position and velocity terms (see rewards.py).
+  # The env's reward is flat (1 per upright step): plan with a small cart-centring term (see rewards.py).
   reward_fn: inverted_pendulum_centered
   # Raw-delta model: with standardised deltas the pole fell in every evaluation (seed 0: 53 at 1,500 and 81 at
   # 3,000 steps, 1000 with raw deltas; docs/benchmarks.md). Why is not established: the standardised fit predicts
   # ~2x the velocity deltas' one-step error as noise (benchmarks/model_calibration.py).
   standardize_targets: false
-  # Horizon 15 (0.6 s) let accurate models plan the cart onto its rail, whatever the centring weights; 30 with
-  # both centring terms balanced both failing models 500/500 (benchmarks/ip_planning_reward.py, docs/benchmarks.md).
-  horizon: 30
+  # Horizon 15 can let an accurate model plan the cart onto its rail; horizon 30 with a cart-velocity term rescued
+  # two such models but scored 1000/1000/490 on a fresh 3-seed sweep, against 1000/1000/1000 for this config
+  # (docs/benchmarks.md, fourth session), so this config stays.
+  horizon: 15
   population_size: 200
   num_elites: 20
   cem_iterations: 3
