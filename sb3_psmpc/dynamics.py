@@ -25,6 +25,10 @@ from torch import nn
 
 __all__ = ["ProbabilisticEnsemble", "FitReport", "PlanningWeights"]
 
+#: The fit's loss (Eq. 5 or Eq. 2) and its holdout score for early stopping, as named by ``fit`` and ``PSMPC``.
+LOSS_TYPES = ("nll", "mse")
+HOLDOUT_SELECTIONS = ("mse", "nll")
+
 _ACTIVATIONS: dict[str, Callable[[th.Tensor], th.Tensor]] = {"silu": F.silu, "relu": F.relu, "tanh": th.tanh, "elu": F.elu}
 # In place, for the rollout buffers: no new hidden-sized tensor per layer and step.
 _ACTIVATIONS_INPLACE = {
@@ -336,9 +340,9 @@ class ProbabilisticEnsemble(nn.Module):
         :param standardize_targets: train on per-dim standardised targets (folded back exactly for planning);
             ``False`` trains on raw deltas (mean 0 / std 1 in the target normaliser)
         """
-        if loss_type not in ("nll", "mse"):
+        if loss_type not in LOSS_TYPES:
             raise ValueError(f"loss_type must be 'nll' or 'mse', got {loss_type!r}")
-        if selection not in ("mse", "nll"):
+        if selection not in HOLDOUT_SELECTIONS:
             raise ValueError(f"selection must be 'mse' or 'nll', got {selection!r}")
         if self.learn_reward and rewards is None:
             raise ValueError("This ensemble learns the reward, so fit() needs rewards")

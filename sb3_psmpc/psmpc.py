@@ -29,6 +29,7 @@ from stable_baselines3.common.utils import safe_mean
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_psmpc.buffers import TransitionBuffer
+from sb3_psmpc.dynamics import HOLDOUT_SELECTIONS, LOSS_TYPES
 from sb3_psmpc.policies import ActorPolicy, MPCPolicy, PlanState
 from sb3_psmpc.rewards import GoalEnvReward, get_reward_spec, goal_layout, is_goal_space, resolve_reward_fn
 
@@ -215,7 +216,7 @@ class PSMPC(BaseAlgorithm):
         )
         if exploration not in EXPLORATIONS:
             raise ValueError(f"exploration must be one of {EXPLORATIONS}, got {exploration!r}")
-        if model_loss not in ("nll", "mse"):
+        if model_loss not in LOSS_TYPES:
             raise ValueError(f"model_loss must be 'nll' or 'mse', got {model_loss!r}")
         self.ensemble_size = ensemble_size
         self.horizon = horizon
@@ -235,7 +236,7 @@ class PSMPC(BaseAlgorithm):
         self.patience = patience
         self.model_loss = model_loss
         self.bootstrap = bootstrap
-        if model_selection not in ("mse", "nll"):
+        if model_selection not in HOLDOUT_SELECTIONS:
             raise ValueError(f"model_selection must be 'mse' or 'nll', got {model_selection!r}")
         self.model_selection = model_selection
         self.standardize_targets = standardize_targets
