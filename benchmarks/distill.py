@@ -23,7 +23,26 @@ import numpy as np
 from sb3_psmpc.compare import RunSpec, read_earlier_results, run_many, write_csv
 
 BUDGETS = {"Pendulum-v1": 2_000, "InvertedPendulum-v5": 3_000, "Reacher-v5": 5_000, "sb3_psmpc/Arm7DoFReach-v0": 15_000}
-RANDOM_RETURN = {"Pendulum-v1": -1230.0, "InvertedPendulum-v5": 8.0, "Reacher-v5": -43.0}  # measured, see docs
+
+
+def random_return(env_id: str, episodes: int = 10, seed: int = 1000) -> float:
+    """Mean return of uniformly random actions on the eval env's seeding (the baseline of "90% from random")."""
+    import gymnasium as gym
+
+    import sb3_psmpc.envs  # noqa: F401
+
+    env = gym.make(env_id)
+    env.reset(seed=seed)
+    env.action_space.seed(seed)
+    returns = []
+    for _ in range(episodes):
+        env.reset()
+        total, done = 0.0, False
+        while not done:
+            _, reward, terminated, truncated, _ = env.step(env.action_space.sample())
+            total, done = total + float(reward), terminated or truncated
+        returns.append(total)
+    return float(np.mean(returns))
 
 
 def latency(model_path: str, env_id: str, n_actor: int = 1000, n_planner: int = 20) -> tuple[float, float]:
@@ -142,8 +161,9 @@ def main(argv: list[str] | None = None) -> None:
         writer.writerows(lat_rows)
 
     lines = [
-        "| env | seed | planner return | actor return | actor/planner (from random) | actor s | planner s | ratio |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| env | seed | planner return | actor return | random return | actor/planner (from random) | actor s | planner s "
+        "| ratio |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for env_id, seed, actor_s, planner_s, ratio in lat_rows:
         final = max(r.timesteps for r in rows if r.env_id == env_id and r.seed == seed)
@@ -155,10 +175,10 @@ def main(argv: list[str] | None = None) -> None:
         actor = next(
             r.eval_mean for r in rows if (r.env_id, r.seed, r.timesteps, r.algo) == (env_id, seed, final, "psmpc-actor")
         )
-        base = RANDOM_RETURN.get(env_id, 0.0)
+        base = random_return(env_id)
         frac = (actor - base) / (planner - base) if planner != base else float("nan")
         lines.append(
-            f"| {env_id} | {seed} | {planner:.1f} | {actor:.1f} | {frac:.2f} | {actor_s:.2e} | {planner_s:.3f} | "
+            f"| {env_id} | {seed} | {planner:.1f} | {actor:.1f} | {base:.1f} | {frac:.2f} | {actor_s:.2e} | {planner_s:.3f} | "
             f"{ratio:.0f}x |"
         )
     text = "\n".join(lines)

@@ -23,7 +23,8 @@ import torch as th
 
 from sb3_psmpc import PSMPC, load_hyperparams
 from sb3_psmpc.compare import deterministic_episode
-from sb3_psmpc.rewards import inverted_pendulum_reward
+from sb3_psmpc.planning import make_optimizer
+from sb3_psmpc.rewards import inverted_pendulum_reward, inverted_pendulum_termination
 
 ENV_ID = "InvertedPendulum-v5"
 DISTILL = {
@@ -40,6 +41,15 @@ def centring_reward(w_x: float, w_v: float):  # type: ignore[no-untyped-def]
         return inverted_pendulum_reward(obs, action, next_obs) - w_x * next_obs[:, 0] ** 2 - w_v * next_obs[:, 2] ** 2
 
     return reward
+
+
+def rail_termination(rail: float):  # type: ignore[no-untyped-def]
+    """The env's termination, plus the cart beyond ``|x| > rail`` (the model never learns the rail's contact)."""
+
+    def termination(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+        return inverted_pendulum_termination(obs, action, next_obs) | (next_obs[:, 0].abs() > rail)
+
+    return termination
 
 
 def run_episode(model: PSMPC, env: gym.Env) -> tuple[float, float]:
@@ -68,6 +78,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--episodes", type=int, default=2)
     parser.add_argument("--max-steps", type=int, default=1000)
     parser.add_argument("--horizon", type=int, default=None, help="plan with this horizon instead of the trained model's")
+    parser.add_argument(
+        "--rails", nargs="+", type=float, default=[0.0], help="plan as if |x_cart| > rail ended the episode (0: off)"
+    )
+    parser.add_argument("--optimizer", default=None, help="plan with optimizer:population:elites:iterations instead")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args(argv)
     th.set_num_threads(args.threads)
@@ -80,16 +94,21 @@ def main(argv: list[str] | None = None) -> None:
     model = PSMPC.load(path, env=gym.make(ENV_ID))
     if args.horizon is not None:
         model.policy.planner.horizon = args.horizon
-    for pair in args.weights:
+    if args.optimizer is not None:
+        name, population, elites, iterations = args.optimizer.split(":")
+        model.policy.planner.optimizer = make_optimizer(name, int(population), int(elites), int(iterations))
+    for pair, rail in [(pair, rail) for pair in args.weights for rail in args.rails]:
         w_x, w_v = (float(w) for w in pair.split(","))
         model.policy.evaluator.reward_fn = centring_reward(w_x, w_v)
+        model.policy.evaluator.termination_fn = rail_termination(rail) if rail > 0 else inverted_pendulum_termination
         env = gym.make(ENV_ID, max_episode_steps=args.max_steps)
         env.reset(seed=1000)
         results = [run_episode(model, env) for _ in range(args.episodes)]
         returns = [r for r, _ in results]
         horizon = model.policy.planner.horizon
         print(
-            f"horizon {horizon}, w_x {w_x:g}, w_v {w_v:g}: returns {returns}, largest one-step cart error {results[0][1]:.4f}"
+            f"horizon {horizon}, w_x {w_x:g}, w_v {w_v:g}, rail {rail:g}: returns {returns}, "
+            f"largest one-step cart error {results[0][1]:.4f}"
         )
 
 

@@ -1,0 +1,121 @@
+"""The planner's ceiling: our CEM/iCEM optimizer with the MuJoCo simulator itself as the model.
+
+    python benchmarks/oracle_planner.py --env Pusher-v5 --configs cem:300:30:3:20 cem:500:50:5:25 --episodes 3
+
+Each config ``optimizer:population:elites:iterations:horizon`` plans every action of a few deterministic episodes
+(env seeded ``--seed``, as the sample-efficiency harness seeds its eval env) with the same optimizer and the same
+planning reward as PSMPC (``sb3_psmpc.rewards``, looked up by env id), but scores each candidate by rolling it
+out in an exact copy of the env's simulator (``mujoco.rollout``, the env's frame skip) instead of the learned
+ensemble. What it tells: if a config fails here, no model can make it succeed, and a bigger planner is needed; if it
+succeeds here and PSMPC with that config does not, the learned model is what falls short. Prints each config's
+returns and the env's reward parts (``reward_*`` of ``info``), summed over the episode.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+import torch as th
+from mujoco import rollout
+
+from sb3_psmpc.compare import deterministic_episode
+from sb3_psmpc.planning import make_optimizer
+from sb3_psmpc.rewards import get_reward_spec
+
+
+class SimulatorPlanner:
+    """``predict`` like an SB3 policy, planning with the env's own simulator (one env, no vectorisation)."""
+
+    def __init__(self, env: gym.Env, optimizer_name: str, population: int, elites: int, iterations: int, horizon: int):
+        self.env = env.unwrapped
+        spec = get_reward_spec(env.spec.id if env.spec is not None else None)
+        if spec is None:
+            raise ValueError(f"no reward function for {env.spec}")
+        self.reward_fn, self.termination_fn = spec.reward_fn, spec.termination_fn
+        self.optimizer = make_optimizer(optimizer_name, population, elites, iterations)
+        self.horizon = horizon
+        self.low = th.as_tensor(env.action_space.low, dtype=th.float32)
+        self.high = th.as_tensor(env.action_space.high, dtype=th.float32)
+        self.model = self.env.model
+        self.scratch = mujoco.MjData(self.model)
+        self.spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+        self.frame_skip = self.env.frame_skip
+        self.mean: th.Tensor | None = None
+        self.generator = th.Generator().manual_seed(0)
+
+    def _observations(self, states: np.ndarray) -> np.ndarray:
+        """The env's observation of each full-physics state: set it in a scratch MjData and call ``_get_obs``."""
+        real_data = self.env.data
+        out = []
+        try:
+            self.env.data = self.scratch  # _get_obs reads self.data
+            for state in states:
+                mujoco.mj_setState(self.model, self.scratch, state, self.spec)
+                mujoco.mj_forward(self.model, self.scratch)
+                out.append(self.env._get_obs())
+        finally:
+            self.env.data = real_data
+        return np.asarray(out, dtype=np.float32)
+
+    def _objective(self, samples: th.Tensor) -> th.Tensor:
+        _, population, horizon, act_dim = samples.shape
+        start = np.empty(mujoco.mj_stateSize(self.model, self.spec))
+        mujoco.mj_getState(self.model, self.env.data, start, self.spec)
+        controls = np.repeat(samples[0].numpy().astype(np.float64), self.frame_skip, axis=1)
+        states, _ = rollout.rollout(self.model, self.scratch, start[None], controls)
+        states = states[:, self.frame_skip - 1 :: self.frame_skip]  # (P, H, nstate): the state after each env step
+        obs_now = th.as_tensor(self._observations(start[None]))
+        next_obs = th.as_tensor(self._observations(states.reshape(population * horizon, -1))).view(population, horizon, -1)
+        obs = th.cat([obs_now.expand(population, 1, -1), next_obs[:, :-1]], dim=1)
+        total = th.zeros(population)
+        alive = th.ones(population, dtype=th.bool)
+        for t in range(horizon):
+            reward = self.reward_fn(obs[:, t], samples[0, :, t], next_obs[:, t])
+            total += th.where(alive, reward, th.zeros_like(reward))
+            if self.termination_fn is not None:
+                alive &= ~self.termination_fn(obs[:, t], samples[0, :, t], next_obs[:, t])
+        return total[None]
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=True):  # type: ignore[no-untyped-def]
+        if self.mean is None or (episode_start is not None and bool(episode_start[0])):
+            self.mean = ((self.low + self.high) / 2).expand(1, self.horizon, -1).clone()
+        result = self.optimizer.optimize(self._objective, self.mean, self.low, self.high, None, self.generator)
+        mid = ((self.low + self.high) / 2).expand(1, 1, -1)
+        self.mean = th.cat([result.next_mean[:, 1:], mid], dim=1)
+        return result.solution[0, 0].numpy(), None
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", default="Pusher-v5")
+    parser.add_argument(
+        "--configs", nargs="+", default=["cem:300:30:3:20"], help="optimizer:population:elites:iterations:horizon"
+    )
+    parser.add_argument("--episodes", type=int, default=3)
+    parser.add_argument("--seed", type=int, default=1000)
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args(argv)
+    th.set_num_threads(args.threads)
+    for config in args.configs:
+        name, population, elites, iterations, horizon = config.split(":")
+        env = gym.make(args.env)
+        planner = SimulatorPlanner(env, name, int(population), int(elites), int(iterations), int(horizon))
+        env.reset(seed=args.seed)
+        began = time.perf_counter()
+        results = [deterministic_episode(planner, env) for _ in range(args.episodes)]
+        returns = [round(r.episode_return, 2) for r in results]
+        parts = {k: round(float(np.mean([r.reward_parts.get(k, 0.0) for r in results])), 2) for k in results[0].reward_parts}
+        seconds = (time.perf_counter() - began) / sum(r.steps for r in results)
+        print(
+            f"{args.env} {config}: returns {returns}, mean {np.mean(returns):.2f} +- {np.std(returns):.2f}; "
+            f"mean parts {parts}; {seconds:.2f} s per step",
+            flush=True,
+        )
+
+
+if __name__ == "__main__":
+    main()
