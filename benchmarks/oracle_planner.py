@@ -24,18 +24,27 @@ from mujoco import rollout
 
 from sb3_psmpc.compare import deterministic_episode
 from sb3_psmpc.planning import make_optimizer
-from sb3_psmpc.rewards import get_reward_spec
+from sb3_psmpc.rewards import get_reward_spec, resolve_reward_fn
 
 
 class SimulatorPlanner:
     """``predict`` like an SB3 policy, planning with the env's own simulator (one env, no vectorisation)."""
 
-    def __init__(self, env: gym.Env, optimizer_name: str, population: int, elites: int, iterations: int, horizon: int):
+    def __init__(
+        self,
+        env: gym.Env,
+        optimizer_name: str,
+        population: int,
+        elites: int,
+        iterations: int,
+        horizon: int,
+        reward: str | None = None,
+    ):
         self.env = env.unwrapped
         spec = get_reward_spec(env.spec.id if env.spec is not None else None)
         if spec is None:
             raise ValueError(f"no reward function for {env.spec}")
-        self.reward_fn, self.termination_fn = spec.reward_fn, spec.termination_fn
+        self.reward_fn, self.termination_fn = resolve_reward_fn(reward) or spec.reward_fn, spec.termination_fn
         self.optimizer = make_optimizer(optimizer_name, population, elites, iterations)
         self.horizon = horizon
         self.low = th.as_tensor(env.action_space.low, dtype=th.float32)
@@ -55,7 +64,7 @@ class SimulatorPlanner:
             self.env.data = self.scratch  # _get_obs reads self.data
             for state in states:
                 mujoco.mj_setState(self.model, self.scratch, state, self.spec)
-                mujoco.mj_forward(self.model, self.scratch)
+                mujoco.mj_kinematics(self.model, self.scratch)  # positions are all _get_obs reads here
                 out.append(self.env._get_obs())
         finally:
             self.env.data = real_data
@@ -95,6 +104,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--configs", nargs="+", default=["cem:300:30:3:20"], help="optimizer:population:elites:iterations:horizon"
     )
+    parser.add_argument("--reward", default=None, help="plan with this named planning reward (sb3_psmpc.rewards)")
     parser.add_argument("--episodes", type=int, default=3)
     parser.add_argument("--seed", type=int, default=1000)
     parser.add_argument("--threads", type=int, default=1)
@@ -103,7 +113,7 @@ def main(argv: list[str] | None = None) -> None:
     for config in args.configs:
         name, population, elites, iterations, horizon = config.split(":")
         env = gym.make(args.env)
-        planner = SimulatorPlanner(env, name, int(population), int(elites), int(iterations), int(horizon))
+        planner = SimulatorPlanner(env, name, int(population), int(elites), int(iterations), int(horizon), args.reward)
         env.reset(seed=args.seed)
         began = time.perf_counter()
         results = [deterministic_episode(planner, env) for _ in range(args.episodes)]
@@ -111,7 +121,8 @@ def main(argv: list[str] | None = None) -> None:
         parts = {k: round(float(np.mean([r.reward_parts.get(k, 0.0) for r in results])), 2) for k in results[0].reward_parts}
         seconds = (time.perf_counter() - began) / sum(r.steps for r in results)
         print(
-            f"{args.env} {config}: returns {returns}, mean {np.mean(returns):.2f} +- {np.std(returns):.2f}; "
+            f"{args.env} {config} (planning reward {args.reward or 'env'}): returns {returns}, "
+            f"mean {np.mean(returns):.2f} +- {np.std(returns):.2f}; "
             f"mean parts {parts}; {seconds:.2f} s per step",
             flush=True,
         )

@@ -93,6 +93,27 @@ def pusher_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.
     return -(obj - goal).norm(dim=-1) - 0.5 * (obj - tips).norm(dim=-1) - 0.1 * (action**2).sum(dim=-1)
 
 
+def pusher_behind_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+    """A *planning* reward for Pusher-v5: the env's reward with the fingertip drawn to a point behind the object.
+
+    The env's ``-0.5 ||tip - object||`` pulls the gripper onto the object from any side; a planner that follows it
+    hovers at the object without pushing it (our CEM with the simulator itself as the model: object-goal part
+    no better than leaving the object alone, ``benchmarks/oracle_planner.py``). Here the tip is drawn to the point
+    ``PUSHER_BEHIND`` m behind the object's centre on the line from the goal, where a push moves the object
+    towards the goal. Evaluation still uses the env's reward.
+    """
+    tips, obj, goal = next_obs[:, 14:17], next_obs[:, 17:20], next_obs[:, 20:23]
+    away = obj - goal
+    away = away / away.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+    behind = obj + PUSHER_BEHIND * away
+    return -(obj - goal).norm(dim=-1) - 0.5 * (behind - tips).norm(dim=-1) - 0.1 * (action**2).sum(dim=-1)
+
+
+#: How far behind the object's centre (m) ``pusher_behind`` draws the tip: the object's radius (0.05) plus the
+#: gripper's capsule (0.02).
+PUSHER_BEHIND = 0.07
+
+
 def _frame_velocity(obs: th.Tensor, next_obs: th.Tensor, index: int) -> th.Tensor:
     # The locomotion envs reward (x_after - x_before) / dt over a frame of several substeps, but the x position
     # is not observed. The trapezoid rule on the observed start and end velocities estimates the mean velocity
@@ -146,7 +167,10 @@ REWARD_SPECS: dict[str, RewardSpec] = {
 
 
 #: Planning rewards that differ from the env's own on purpose (named in YAML as ``reward_fn: <name>``).
-PLANNING_REWARDS: dict[str, TransitionFn] = {"inverted_pendulum_centered": inverted_pendulum_centered_reward}
+PLANNING_REWARDS: dict[str, TransitionFn] = {
+    "inverted_pendulum_centered": inverted_pendulum_centered_reward,
+    "pusher_behind": pusher_behind_reward,
+}
 
 
 def resolve_reward_fn(reward_fn: TransitionFn | str | None) -> TransitionFn | None:

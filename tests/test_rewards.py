@@ -105,3 +105,22 @@ def test_planning_reward_by_name() -> None:
     assert model.policy.termination_fn is not None  # the env's termination still applies
     with pytest.raises(ValueError, match="Unknown reward_fn name"):
         PSMPC("MlpPolicy", "InvertedPendulum-v5", reward_fn="no-such-reward")
+
+
+def test_pusher_behind_draws_the_tip_behind_the_object() -> None:
+    from sb3_psmpc.rewards import PUSHER_BEHIND, pusher_behind_reward, pusher_reward
+
+    # Object at the origin, goal 0.3 m along +x: "behind" is PUSHER_BEHIND m along -x.
+    tips = th.tensor([[-PUSHER_BEHIND, 0.0, 0.0], [PUSHER_BEHIND, 0.0, 0.0], [0.0, PUSHER_BEHIND, 0.0]])
+    next_obs = th.zeros(3, 23)
+    next_obs[:, 14:17] = tips
+    next_obs[:, 20] = 0.3
+    act = th.zeros(3, 7)
+    shaped = pusher_behind_reward(next_obs, act, next_obs).numpy()
+    # Behind: no distance to pay; in front (between object and goal) or beside: 0.5 x the distance to that point.
+    np.testing.assert_allclose(
+        shaped, [-0.3, -0.3 - 0.5 * 2 * PUSHER_BEHIND, -0.3 - 0.5 * np.sqrt(2) * PUSHER_BEHIND], rtol=1e-5
+    )
+    # The env's reward cannot tell the three apart: all at the same distance from the object.
+    env_reward = pusher_reward(next_obs, act, next_obs).numpy()
+    np.testing.assert_allclose(env_reward, env_reward[0], rtol=1e-6)
