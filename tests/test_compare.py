@@ -112,3 +112,23 @@ def test_read_earlier_results_keeps_a_cut_short_calls_runs(tmp_path) -> None:
     # Seed 1 comes whole from the newer call: its old 1,000-step row is not mixed with the rerun.
     assert by_key == {("psmpc", 0, 2000): -150.0, ("psmpc", 1, 2000): -160.0, ("sac", 0, 1000): -1200.0}
     assert read_earlier_results(str(tmp_path / "missing")) == []
+
+
+def test_quickstart_extra_installs_what_the_main_job_uses() -> None:
+    """The README's first command installs only the ``plots`` extra and runs ``python -m sb3_psmpc``, which writes
+    TensorBoard logs (``--log-dir``) and PNG curves: a fresh machine failed with SB3's "tensorboard is not
+    installed" while the tests extra (which has it) hid that here."""
+    import pathlib
+    import re
+
+    root = pathlib.Path(__file__).resolve().parents[1]
+    plots_line = re.search(r"^plots = \[(.*)\]$", (root / "pyproject.toml").read_text(), re.M)  # no tomllib on 3.10
+    assert plots_line is not None
+    readme = (root / "README.md").read_text()
+    first_block = re.search(r"```bash\n(.*?)```", readme, re.S)
+    assert first_block is not None and "python -m sb3_psmpc" in first_block.group(1)
+    assert '".[plots]"' in first_block.group(1)
+    main_args = (root / "sb3_psmpc" / "__main__.py").read_text()
+    assert "--log-dir" in main_args  # so the job logs to TensorBoard
+    names = {re.split(r"[<>=\[ ]", dep.strip().strip('"'))[0] for dep in plots_line.group(1).split(",")}
+    assert {"tensorboard", "matplotlib"} <= names
