@@ -165,6 +165,7 @@ def main(argv: list[str] | None = None) -> None:
         "| ratio |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
+    random_returns = {env_id: random_return(env_id) for env_id in sorted({r[0] for r in lat_rows})}
     for env_id, seed, actor_s, planner_s, ratio in lat_rows:
         final = max(r.timesteps for r in rows if r.env_id == env_id and r.seed == seed)
         planner = next(
@@ -175,7 +176,7 @@ def main(argv: list[str] | None = None) -> None:
         actor = next(
             r.eval_mean for r in rows if (r.env_id, r.seed, r.timesteps, r.algo) == (env_id, seed, final, "psmpc-actor")
         )
-        base = random_return(env_id)
+        base = random_returns[env_id]
         frac = (actor - base) / (planner - base) if planner != base else float("nan")
         lines.append(
             f"| {env_id} | {seed} | {planner:.1f} | {actor:.1f} | {base:.1f} | {frac:.2f} | {actor_s:.2e} | {planner_s:.3f} | "

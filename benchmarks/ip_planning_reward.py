@@ -14,6 +14,7 @@ is the model wrong, or the plan?
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 
@@ -97,7 +98,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.optimizer is not None:
         name, population, elites, iterations = args.optimizer.split(":")
         model.policy.planner.optimizer = make_optimizer(name, int(population), int(elites), int(iterations))
-    for pair, rail in [(pair, rail) for pair in args.weights for rail in args.rails]:
+    for pair, rail in itertools.product(args.weights, args.rails):
         w_x, w_v = (float(w) for w in pair.split(","))
         model.policy.evaluator.reward_fn = centring_reward(w_x, w_v)
         model.policy.evaluator.termination_fn = rail_termination(rail) if rail > 0 else inverted_pendulum_termination

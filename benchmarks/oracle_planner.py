@@ -23,7 +23,7 @@ import torch as th
 from mujoco import rollout
 
 from sb3_psmpc.compare import deterministic_episode
-from sb3_psmpc.planning import make_optimizer
+from sb3_psmpc.planning import Planner, make_optimizer
 from sb3_psmpc.rewards import get_reward_spec, resolve_reward_fn
 
 
@@ -45,10 +45,11 @@ class SimulatorPlanner:
         if spec is None:
             raise ValueError(f"no reward function for {env.spec}")
         self.reward_fn, self.termination_fn = resolve_reward_fn(reward) or spec.reward_fn, spec.termination_fn
-        self.optimizer = make_optimizer(optimizer_name, population, elites, iterations)
-        self.horizon = horizon
-        self.low = th.as_tensor(env.action_space.low, dtype=th.float32)
-        self.high = th.as_tensor(env.action_space.high, dtype=th.float32)
+        low = th.as_tensor(env.action_space.low, dtype=th.float32)
+        high = th.as_tensor(env.action_space.high, dtype=th.float32)
+        # PSMPC's planner for its warm start (initial mean, shift); the simulator replaces its evaluator.
+        optimizer = make_optimizer(optimizer_name, population, elites, iterations)
+        self.planner = Planner(None, optimizer, low, high, horizon)  # type: ignore[arg-type]
         self.model = self.env.model
         self.scratch = mujoco.MjData(self.model)
         self.spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
@@ -90,11 +91,13 @@ class SimulatorPlanner:
         return total[None]
 
     def predict(self, obs, state=None, episode_start=None, deterministic=True):  # type: ignore[no-untyped-def]
+        planner = self.planner
         if self.mean is None or (episode_start is not None and bool(episode_start[0])):
-            self.mean = ((self.low + self.high) / 2).expand(1, self.horizon, -1).clone()
-        result = self.optimizer.optimize(self._objective, self.mean, self.low, self.high, None, self.generator)
-        mid = ((self.low + self.high) / 2).expand(1, 1, -1)
-        self.mean = th.cat([result.next_mean[:, 1:], mid], dim=1)
+            self.mean = planner.initial_mean(1)
+        result = planner.optimizer.optimize(
+            self._objective, self.mean, planner.action_low, planner.action_high, None, self.generator
+        )
+        self.mean = planner.shift(result.next_mean)
         return result.solution[0, 0].numpy(), None
 
 

@@ -88,9 +88,19 @@ def reacher_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th
     return -next_obs[:, 8:10].norm(dim=-1) - 1.0 * (action**2).sum(dim=-1)
 
 
-def pusher_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+def _pusher_reward(action: th.Tensor, next_obs: th.Tensor, behind: float) -> th.Tensor:
+    """Pusher-v5's reward with the tip's target ``behind`` m behind the object's centre, away from the goal (0: the
+    object's centre itself, the env's own reward)."""
     tips, obj, goal = next_obs[:, 14:17], next_obs[:, 17:20], next_obs[:, 20:23]
-    return -(obj - goal).norm(dim=-1) - 0.5 * (obj - tips).norm(dim=-1) - 0.1 * (action**2).sum(dim=-1)
+    reach = obj
+    if behind:
+        away = obj - goal
+        reach = obj + behind * away / away.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+    return -(obj - goal).norm(dim=-1) - 0.5 * (reach - tips).norm(dim=-1) - 0.1 * (action**2).sum(dim=-1)
+
+
+def pusher_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+    return _pusher_reward(action, next_obs, behind=0.0)
 
 
 def pusher_behind_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
@@ -102,11 +112,7 @@ def pusher_behind_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor)
     ``PUSHER_BEHIND`` m behind the object's centre on the line from the goal, where a push moves the object
     towards the goal. Evaluation still uses the env's reward.
     """
-    tips, obj, goal = next_obs[:, 14:17], next_obs[:, 17:20], next_obs[:, 20:23]
-    away = obj - goal
-    away = away / away.norm(dim=-1, keepdim=True).clamp_min(1e-6)
-    behind = obj + PUSHER_BEHIND * away
-    return -(obj - goal).norm(dim=-1) - 0.5 * (behind - tips).norm(dim=-1) - 0.1 * (action**2).sum(dim=-1)
+    return _pusher_reward(action, next_obs, behind=PUSHER_BEHIND)
 
 
 #: How far behind the object's centre (m) ``pusher_behind`` draws the tip: the object's radius (0.05) plus the
