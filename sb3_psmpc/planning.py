@@ -33,6 +33,7 @@ __all__ = [
     "Planner",
     "PlanResult",
     "make_optimizer",
+    "auto_planning_dtype",
 ]
 
 RewardFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
@@ -45,6 +46,19 @@ PROPAGATIONS = ("ts1", "tsinf", "expectation", "fixed")
 OPTIMIZERS = ("cem", "icem", "random")
 
 
+def auto_planning_dtype(device: th.device) -> th.dtype:
+    """The rollout dtype that ``planning_dtype="auto"`` picks on ``device``.
+
+    bfloat16 on a CPU with AMX tiles, where oneDNN runs the planner's matmuls 1.8-2.5x faster than fp32 and
+    trained models rank candidates as fp32 does (docs/benchmarks.md, sixth session); float32 everywhere else (a
+    CPU without AMX, or a GPU: neither measured in bf16).
+    """
+    if device.type != "cpu":
+        return th.float32
+    has_amx = getattr(th.cpu, "_is_amx_tile_supported", None)  # private in torch; absent: assume no AMX
+    return th.bfloat16 if has_amx is not None and has_amx() else th.float32
+
+
 class TrajectoryEvaluator:
     """Expected return of action sequences under the ensemble, estimated with particles (Sec. III-D).
 
@@ -53,7 +67,8 @@ class TrajectoryEvaluator:
     :param termination_fn: batched ``(obs, action, next_obs) -> (rows,) bool``, or ``None`` for no termination
     :param num_particles: particles per candidate
     :param propagation: one of :data:`PROPAGATIONS` (``fixed`` is chosen per call by passing members)
-    :param dtype: compute dtype of the rollout matmuls (``torch.float32`` or ``torch.bfloat16``)
+    :param dtype: compute dtype of the rollout matmuls (``torch.float32`` or ``torch.bfloat16``); ``None``:
+        :func:`auto_planning_dtype` of the device the weights are prepared on
     :param frozen_dims: observation dims that the dynamics cannot change (a GoalEnv's desired goal): copied from
         the state instead of predicted, so the goal does not drift with the model's noise over the horizon
     """
@@ -65,7 +80,7 @@ class TrajectoryEvaluator:
         termination_fn: RewardFn | None = None,
         num_particles: int = 20,
         propagation: str = "tsinf",
-        dtype: th.dtype = th.float32,
+        dtype: th.dtype | None = th.float32,
         frozen_dims: list[int] | None = None,
     ) -> None:
         if propagation not in PROPAGATIONS:
@@ -89,7 +104,8 @@ class TrajectoryEvaluator:
     def prepare_weights(self, members: th.Tensor | None, device: th.device) -> PlanningWeights:
         """The ensemble's weights gathered for ``members`` (or all members) and folded, for :meth:`evaluate`."""
         index = members.to(device) if members is not None else th.arange(self.ensemble.ensemble_size, device=device)
-        return self.ensemble.planning_weights(index, self.dtype)
+        dtype = self.dtype if self.dtype is not None else auto_planning_dtype(th.device(device))
+        return self.ensemble.planning_weights(index, dtype)
 
     def _check_reward(self, reward: th.Tensor, rows: int, what: str) -> th.Tensor:
         if reward.shape != (rows,):

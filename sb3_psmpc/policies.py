@@ -30,7 +30,9 @@ TransitionFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
 #: pure function of the weights, the observation and the state.
 DETERMINISTIC_SEED = 0
 
-_DTYPES = {"float32": th.float32, "bfloat16": th.bfloat16}
+#: ``"auto"`` (``None`` for the evaluator): bf16 on a CPU with AMX, else fp32 (see
+#: :func:`~sb3_psmpc.planning.auto_planning_dtype`).
+_DTYPES: dict[str, th.dtype | None] = {"auto": None, "float32": th.float32, "bfloat16": th.bfloat16}
 
 
 class MPCPolicy(BasePolicy):
@@ -54,7 +56,8 @@ class MPCPolicy(BasePolicy):
     :param optimizer: ``"cem"``, ``"icem"`` or ``"random"``
     :param optimizer_kwargs: extra arguments of the optimizer (e.g. iCEM's ``beta``)
     :param alpha: CEM smoothing of mean and variance
-    :param planning_dtype: ``"float32"`` or ``"bfloat16"`` for the rollout matmuls
+    :param planning_dtype: ``"auto"`` (bf16 on a CPU with AMX, else fp32), ``"float32"`` or ``"bfloat16"`` for the
+        rollout matmuls
     :param model_learning_rate: Adam rate of the ensemble
     :param weight_decay: L2 weight decay of the ensemble
     :param frozen_obs_dims: observation dims the planner keeps fixed over the horizon (a GoalEnv's desired goal)
@@ -86,7 +89,7 @@ class MPCPolicy(BasePolicy):
         optimizer: str = "cem",
         optimizer_kwargs: dict[str, Any] | None = None,
         alpha: float = 0.1,
-        planning_dtype: str = "float32",
+        planning_dtype: str = "auto",
         model_learning_rate: float = 1e-3,
         weight_decay: float = 5e-5,
         actor_kwargs: dict[str, Any] | None = None,

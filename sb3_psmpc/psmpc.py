@@ -104,7 +104,8 @@ class PSMPC(BaseAlgorithm):
         ``sb3_psmpc.rewards.PLANNING_REWARDS``; defaults to the known reward of the env id
     :param termination_fn: batched torch ``(obs, action, next_obs) -> (N,) bool``; defaults to the env id's
     :param learn_reward: make the ensemble predict the reward; ``None``: only when no reward function is known
-    :param planning_dtype: ``"float32"`` or ``"bfloat16"`` for the planner's matmuls
+    :param planning_dtype: the planner's matmul dtype: ``"auto"`` (bfloat16 on a CPU with AMX tiles, where it was
+        measured faster and as accurate for planning; float32 elsewhere), ``"float32"`` or ``"bfloat16"``
     :param distill: guided policy optimization (Sec. IV-C): also train an :class:`ActorPolicy` on planner labels,
         alternating MPC episodes with actor episodes whose transitions feed the model too
     :param actor_episodes_per_iter: actor episodes after each MPC episode (Algorithm 2, lines 9-12)
@@ -170,7 +171,7 @@ class PSMPC(BaseAlgorithm):
         reward_fn: Any = None,
         termination_fn: Any = None,
         learn_reward: bool | None = None,
-        planning_dtype: str = "float32",
+        planning_dtype: str = "auto",
         distill: bool = False,
         actor_episodes_per_iter: int = 1,
         actor_epochs: int = 20,

@@ -12,7 +12,7 @@ import torch as th
 
 from sb3_psmpc.benchmark import PlannerConfig, main, make_ensemble, with_realistic_deltas
 from sb3_psmpc.dynamics import ProbabilisticEnsemble
-from sb3_psmpc.planning import CEMOptimizer, Planner, TrajectoryEvaluator
+from sb3_psmpc.planning import CEMOptimizer, Planner, TrajectoryEvaluator, auto_planning_dtype
 from sb3_psmpc.rewards import half_cheetah_reward
 
 OBS, ACT = 17, 6
@@ -48,6 +48,32 @@ def test_bf16_returns_agree_with_fp32(propagation: str) -> None:
     for e in range(2):
         top_ref, top_low = set(ref[e].topk(10).indices.tolist()), set(low[e].topk(10).indices.tolist())
         assert len(top_ref & top_low) >= 7
+
+
+def test_auto_dtype_is_bf16_only_on_a_cpu_with_amx() -> None:
+    has_amx = th.cpu._is_amx_tile_supported()
+    assert auto_planning_dtype(th.device("cpu")) == (th.bfloat16 if has_amx else th.float32)
+    assert auto_planning_dtype(th.device("cuda")) == th.float32  # bf16 on GPUs was never measured
+    ens = small_ensemble()
+    auto = TrajectoryEvaluator(ens, half_cheetah_reward, None, 6, "tsinf", None)
+    fp32 = TrajectoryEvaluator(ens, half_cheetah_reward, None, 6, "tsinf", th.float32)
+    assert auto.prepare_weights(None, th.device("cpu")).dtype == auto_planning_dtype(th.device("cpu"))
+    assert fp32.prepare_weights(None, th.device("cpu")).dtype == th.float32
+
+
+def test_psmpc_plans_in_auto_dtype_unless_told_otherwise() -> None:
+    import gymnasium as gym
+
+    from sb3_psmpc import PSMPC
+
+    small = {"horizon": 3, "population_size": 8, "num_elites": 2, "cem_iterations": 1, "num_particles": 5}
+    default = PSMPC("MlpPolicy", gym.make("Pendulum-v1"), **small)
+    assert default.planning_dtype == "auto"
+    assert default.policy.evaluator.prepare_weights(None, th.device("cpu")).dtype == auto_planning_dtype(th.device("cpu"))
+    fp32 = PSMPC("MlpPolicy", gym.make("Pendulum-v1"), planning_dtype="float32", **small)
+    assert fp32.policy.evaluator.prepare_weights(None, th.device("cpu")).dtype == th.float32
+    with pytest.raises(ValueError, match="planning_dtype"):
+        PSMPC("MlpPolicy", gym.make("Pendulum-v1"), planning_dtype="float16", **small)
 
 
 @pytest.mark.parametrize("propagation", ["tsinf", "ts1", "expectation", "fixed"])
