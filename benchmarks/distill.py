@@ -17,12 +17,24 @@ import json
 import os
 import sys
 import time
+from typing import Any
 
 import numpy as np
 
-from sb3_psmpc.compare import RunSpec, read_earlier_results, run_many, write_csv
+from sb3_psmpc.compare import RunSpec, deterministic_episode, read_earlier_results, run_many, write_csv
 
 BUDGETS = {"Pendulum-v1": 2_000, "InvertedPendulum-v5": 3_000, "Reacher-v5": 5_000, "sb3_psmpc/Arm7DoFReach-v0": 15_000}
+
+
+class UniformActions:
+    """Acts like an SB3 model for :func:`~sb3_psmpc.compare.deterministic_episode`, with uniformly random actions
+    drawn from (and seeded through) the action space."""
+
+    def __init__(self, action_space: Any) -> None:
+        self.action_space = action_space
+
+    def predict(self, obs: Any, state: Any = None, episode_start: Any = None, deterministic: bool = False) -> tuple[Any, Any]:
+        return self.action_space.sample(), state
 
 
 def random_return(env_id: str, episodes: int = 10, seed: int = 1000) -> float:
@@ -34,15 +46,8 @@ def random_return(env_id: str, episodes: int = 10, seed: int = 1000) -> float:
     env = gym.make(env_id)
     env.reset(seed=seed)
     env.action_space.seed(seed)
-    returns = []
-    for _ in range(episodes):
-        env.reset()
-        total, done = 0.0, False
-        while not done:
-            _, reward, terminated, truncated, _ = env.step(env.action_space.sample())
-            total, done = total + float(reward), terminated or truncated
-        returns.append(total)
-    return float(np.mean(returns))
+    agent = UniformActions(env.action_space)
+    return float(np.mean([deterministic_episode(agent, env).episode_return for _ in range(episodes)]))
 
 
 def latency(model_path: str, env_id: str, n_actor: int = 1000, n_planner: int = 20) -> tuple[float, float]:

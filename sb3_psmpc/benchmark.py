@@ -1,6 +1,6 @@
 """Speed benchmarks of the planner and of model training (issue #4).
 
-    python -m sb3_psmpc.benchmark planner [--configs pets-halfcheetah ...] [--dtype float32|bfloat16]
+    python -m sb3_psmpc.benchmark planner [--configs pets-halfcheetah ...] [--dtype float32|bfloat16|auto]
                                           [--threads N] [--n-envs 1 4 16] [--json out.json]
     python -m sb3_psmpc.benchmark refit [--threads N] [--json out.json]
 
@@ -39,7 +39,7 @@ import torch.nn.functional as F
 
 from sb3_psmpc.dynamics import FitReport, PlanningWeights, ProbabilisticEnsemble
 from sb3_psmpc.hyperparams import load_hyperparams
-from sb3_psmpc.planning import CEMOptimizer, Planner, TrajectoryEvaluator
+from sb3_psmpc.planning import CEMOptimizer, Planner, TrajectoryEvaluator, auto_planning_dtype
 from sb3_psmpc.rewards import half_cheetah_reward
 
 __all__ = [
@@ -512,7 +512,7 @@ def _fmt_planner(rows: list[dict[str, Any]]) -> str:
     for r in rows:
         cells = [
             r["config"],
-            r["dtype"],
+            r["dtype"] + (" (default)" if r.get("is_default_dtype") else ""),
             str(r["n_envs"]),
             f"{r['plan_s']:.3f}",
             f"{r['plan_s_per_env']:.3f}",
@@ -556,7 +556,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("planner", help="planning time, evaluations/s and fraction of the roofline")
     p.add_argument("--configs", nargs="+", default=None, choices=sorted(PLANNER_CONFIGS))
-    p.add_argument("--dtype", nargs="+", default=["float32"], choices=sorted(_DTYPES))
+    p.add_argument(
+        "--dtype",
+        nargs="+",
+        default=["float32", "auto"],
+        choices=[*sorted(_DTYPES), "auto"],
+        help="auto: what PSMPC plans in by default on this machine (planning_dtype='auto')",
+    )
     p.add_argument("--n-envs", nargs="+", type=int, default=None, help="per-env timing of the YAML config (and Thompson)")
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--warmup", type=int, default=2)
@@ -589,11 +595,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             configs = ["yaml-halfcheetah", "yaml-halfcheetah-thompson"]
         else:
             configs = DEFAULT_CONFIGS
+        default_dtype = str(auto_planning_dtype(th.device("cpu"))).removeprefix("torch.")
+        meta["default_planning_dtype"] = default_dtype
+        dtypes = list(dict.fromkeys(default_dtype if d == "auto" else d for d in args.dtype))
         rows = []
         for name in configs:
-            for dt in args.dtype:
+            for dt in dtypes:
                 for n_envs in args.n_envs or [1]:
                     row = bench_planner(PLANNER_CONFIGS[name], _DTYPES[dt], n_envs, args.repeats, args.warmup, args.seed)
+                    row["is_default_dtype"] = dt == default_dtype
                     rows.append(row)
                     print(_fmt_planner([row]).splitlines()[-1].replace("| nan |", "| (later) |"), flush=True)
         for row in rows:
