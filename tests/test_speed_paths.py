@@ -133,9 +133,17 @@ def test_benchmark_planner_entry_point_writes_json(tmp_path: Path) -> None:
     assert "accuracy_rel_error" in rows[1]
 
 
+def test_benchmark_times_fp32_and_the_default_dtype_by_default() -> None:
+    default = str(auto_planning_dtype(th.device("cpu"))).removeprefix("torch.")
+    rows = main(["planner", "--tiny", "--repeats", "1", "--warmup", "1"])["planner"]
+    assert [r["dtype"] for r in rows] == list(dict.fromkeys(["float32", default]))
+    assert [r["dtype"] for r in rows if r["is_default_dtype"]] == [default]
+
+
 def test_benchmark_n_envs_and_refit_write_json(tmp_path: Path) -> None:
     out = tmp_path / "n_envs.json"
-    result = main(["planner", "--tiny", "--n-envs", "1", "2", "--repeats", "2", "--warmup", "1", "--json", str(out)])
+    args = ["planner", "--tiny", "--dtype", "float32", "--n-envs", "1", "2", "--repeats", "2", "--warmup", "1"]
+    result = main([*args, "--json", str(out)])
     assert [r["n_envs"] for r in result["planner"]] == [1, 2]
     assert json.loads(out.read_text())["planner"][1]["plan_s_per_env"] > 0
     refit = main(["refit", "--tiny", "--json", str(tmp_path / "refit.json")])["refit"]

@@ -1,6 +1,8 @@
 # PSMPC hyperparameters in RL Zoo format, tuned for speed on a 2-core CPU (see docs/benchmarks.md).
 # The class defaults are PETS' (5 x 4x200 SiLU, population 500, 50 elites, 5 iterations, horizon 30,
 # 20 particles); these entries trade planner size for wall-clock at the budgets of the benchmarks.
+# planning_dtype: the class default "auto" plans in bf16 on a CPU with AMX (fp32 elsewhere). Entries whose
+# documented results were measured in fp32 and not re-run in bf16 pin float32, so that they reproduce them.
 Pendulum-v1:
   n_timesteps: 2000
   policy: MlpPolicy
@@ -44,6 +46,10 @@ InvertedPendulum-v5:
   # two such models but scored 1000/1000/490 on a fresh 3-seed sweep, against 1000/1000/1000 for this config
   # (docs/benchmarks.md, fourth session), so this config stays.
   horizon: 15
+  # fp32, not the "auto" default (bf16 on AMX CPUs): bf16 planning scored 575/1000/484 at 3,000 steps against
+  # fp32's 1000/1000/1000, and on a trained IP model it moves the chosen action by half the planner's own seed
+  # noise, the most of any env checked (docs/benchmarks.md, sixth session).
+  planning_dtype: float32
   population_size: 200
   num_elites: 20
   cem_iterations: 3
@@ -58,6 +64,7 @@ InvertedPendulum-v5:
 Reacher-v5:
   n_timesteps: 5000
   policy: MlpPolicy
+  planning_dtype: float32  # results in docs/ are fp32 runs
   horizon: 15
   # Population, not the model, limited Reacher: the same 2.5k-step model scored -6.3 with 200/20 and -4.5 with
   # 400/40 candidates/elites (docs/benchmarks.md).
@@ -75,6 +82,7 @@ Reacher-v5:
 Pusher-v5:
   n_timesteps: 10000
   policy: MlpPolicy
+  planning_dtype: float32  # results in docs/ are fp32 runs
   horizon: 20
   population_size: 300
   num_elites: 30
@@ -90,6 +98,9 @@ Pusher-v5:
 HalfCheetah-v5:
   n_timesteps: 50000
   policy: MlpPolicy
+  # Plans in the default (bf16 here), unlike the Reacher, Pusher and arm entries: its documented runs were fp32, but the
+  # 50k target needs the speed (0.088 vs 0.174 s per action, 1 thread) and on a trained 20k model bf16 moved the
+  # chosen action by 1/7 of the planner's own seed noise (docs/benchmarks.md, sixth session). Not re-run in bf16.
   horizon: 15
   population_size: 200
   num_elites: 20
@@ -147,6 +158,7 @@ Swimmer-v5:
 sb3_psmpc/Arm7DoFReach-v0:
   n_timesteps: 15000
   policy: MlpPolicy
+  planning_dtype: float32  # results in docs/ are fp32 runs
   horizon: 15
   population_size: 200
   num_elites: 20
