@@ -61,7 +61,7 @@ def test_auto_dtype_is_bf16_only_on_a_cpu_with_amx() -> None:
     assert fp32.prepare_weights(None, th.device("cpu")).dtype == th.float32
 
 
-def test_psmpc_plans_in_auto_dtype_unless_told_otherwise() -> None:
+def test_psmpc_plans_in_auto_dtype_unless_told_otherwise(tmp_path: Path) -> None:
     import gymnasium as gym
 
     from sb3_psmpc import PSMPC
@@ -74,6 +74,9 @@ def test_psmpc_plans_in_auto_dtype_unless_told_otherwise() -> None:
     assert fp32.policy.evaluator.prepare_weights(None, th.device("cpu")).dtype == th.float32
     with pytest.raises(ValueError, match="planning_dtype"):
         PSMPC("MlpPolicy", gym.make("Pendulum-v1"), planning_dtype="float16", **small)
+    default.save(tmp_path / "auto.zip")
+    forced = PSMPC.load(tmp_path / "auto.zip", planning_dtype="float32")  # load's kwargs override saved attributes
+    assert forced.policy.evaluator.prepare_weights(None, th.device("cpu")).dtype == th.float32
 
 
 @pytest.mark.parametrize("propagation", ["tsinf", "ts1", "expectation", "fixed"])
