@@ -49,9 +49,10 @@ OPTIMIZERS = ("cem", "icem", "random")
 def auto_planning_dtype(device: th.device) -> th.dtype:
     """The rollout dtype that ``planning_dtype="auto"`` picks on ``device``.
 
-    bfloat16 on a CPU with AMX tiles, where oneDNN runs the planner's matmuls 1.8-2.5x faster than fp32 and
-    trained models rank candidates as fp32 does (docs/benchmarks.md, sixth session); float32 everywhere else (a
-    CPU without AMX, or a GPU: neither measured in bf16).
+    bfloat16 on a CPU with AMX tiles, where oneDNN runs the planner's matmuls 1.8-2.5x faster than fp32 and, on
+    trained models of five envs, bf16 moved the planned action by far less than the planner's own sampling noise
+    (docs/benchmarks.md, sixth session; InvertedPendulum-v5, the sensitive one, pins fp32 in the YAML); float32
+    everywhere else (a CPU without AMX, or a GPU: neither measured in bf16).
     """
     if device.type != "cpu":
         return th.float32

@@ -105,7 +105,8 @@ class PSMPC(BaseAlgorithm):
     :param termination_fn: batched torch ``(obs, action, next_obs) -> (N,) bool``; defaults to the env id's
     :param learn_reward: make the ensemble predict the reward; ``None``: only when no reward function is known
     :param planning_dtype: the planner's matmul dtype: ``"auto"`` (bfloat16 on a CPU with AMX tiles, where it was
-        measured faster and as accurate for planning; float32 elsewhere), ``"float32"`` or ``"bfloat16"``
+        measured ~2x faster and close to fp32 on trained models; float32 elsewhere), ``"float32"`` or ``"bfloat16"``.
+        Sensitive planners may need fp32: InvertedPendulum-v5's YAML pins it (docs/benchmarks.md)
     :param distill: guided policy optimization (Sec. IV-C): also train an :class:`ActorPolicy` on planner labels,
         alternating MPC episodes with actor episodes whose transitions feed the model too
     :param actor_episodes_per_iter: actor episodes after each MPC episode (Algorithm 2, lines 9-12)
