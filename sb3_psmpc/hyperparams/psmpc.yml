@@ -82,11 +82,14 @@ Reacher-v5:
 Pusher-v5:
   n_timesteps: 10000
   policy: MlpPolicy
-  planning_dtype: float32  # results in docs/ are fp32 runs
+  # Plan to push: the tip is drawn to a point behind the object (rewards.py), and 5 CEM iterations, the smallest
+  # planner whose perfect-model ceiling passed SAC at 100k (benchmarks/oracle_planner.py). 3 seeds: -41.85 at 10k
+  # in bf16, SAC -40.15 at 100k (docs/benchmarks.md, sixth session); the env's reward with 3 iterations: -42.0.
+  reward_fn: pusher_behind
   horizon: 20
   population_size: 300
   num_elites: 30
-  cem_iterations: 3
+  cem_iterations: 5
   num_particles: 5
   learning_starts: 500
   train_freq: 2
@@ -98,7 +101,7 @@ Pusher-v5:
 HalfCheetah-v5:
   n_timesteps: 50000
   policy: MlpPolicy
-  # Plans in the default (bf16 here), unlike the Reacher, Pusher and arm entries: its documented runs were fp32, but the
+  # Plans in the default (bf16 here), unlike the Reacher and arm entries: its documented runs were fp32, but the
   # 50k target needs the speed (0.088 vs 0.174 s per action, 1 thread) and on a trained 20k model bf16 moved the
   # chosen action by 1/7 of the planner's own seed noise (docs/benchmarks.md, sixth session). Not re-run in bf16.
   horizon: 15
