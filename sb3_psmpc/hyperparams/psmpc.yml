@@ -64,7 +64,6 @@ InvertedPendulum-v5:
 Reacher-v5:
   n_timesteps: 5000
   policy: MlpPolicy
-  planning_dtype: float32  # results in docs/ are fp32 runs
   horizon: 15
   # Population, not the model, limited Reacher: the same 2.5k-step model scored -6.3 with 200/20 and -4.5 with
   # 400/40 candidates/elites (docs/benchmarks.md).
@@ -101,7 +100,7 @@ Pusher-v5:
 HalfCheetah-v5:
   n_timesteps: 50000
   policy: MlpPolicy
-  # Plans in the default (bf16 here), unlike the Reacher and arm entries: its documented runs were fp32, but the
+  # Plans in the default (bf16 here), unlike the arm entry: its documented runs were fp32, but the
   # 50k target needs the speed (0.088 vs 0.174 s per action, 1 thread) and on a trained 20k model bf16 moved the
   # chosen action by 1/7 of the planner's own seed noise (docs/benchmarks.md, sixth session). Not re-run in bf16.
   horizon: 15
