@@ -2,7 +2,8 @@
 
     python benchmarks/bf16_trained.py --models Pendulum-v1=results/.../model.zip InvertedPendulum-v5=... --states 8
 
-The planner benchmark's accuracy check (``sb3_psmpc.benchmark.return_accuracy``) runs on a synthetic ensemble;
+The planner benchmark's accuracy check (``sb3_psmpc.benchmark.return_accuracy``, same metrics:
+``ranking_agreement``) runs on a synthetic ensemble;
 this one loads saved PSMPC models, collects real states along one deterministic fp32 episode (env seeded
 ``--seed``), and at each state plans with the model's own planner config in two ways:
 
@@ -26,6 +27,7 @@ import torch as th
 
 import sb3_psmpc.envs  # noqa: F401  (registers the arm)
 from sb3_psmpc import PSMPC
+from sb3_psmpc.benchmark import ranking_agreement
 from sb3_psmpc.planning import Planner, TrajectoryEvaluator
 
 
@@ -44,11 +46,8 @@ class TwinEvaluator:
         ref = self.fp32.evaluate(obs, samples, members, generator, weights)
         got = self.low.evaluate(obs, samples, members, th.Generator().set_state(state))
         for r, g in zip(ref, got):
-            k = min(self.num_elites, r.numel())
-            shared = len(set(r.topk(k).indices.tolist()) & set(g.topk(k).indices.tolist())) / k
-            rel = float((g - r).norm() / r.norm().clamp_min(1e-12))
-            spread = float((g - r).pow(2).mean().sqrt() / r.std().clamp_min(1e-12))
-            self.records.append((rel, spread, shared))
+            agreement = ranking_agreement(r, g, self.num_elites)
+            self.records.append((agreement["rel_error"], agreement["error_over_spread"], agreement["elite_overlap"]))
         return ref
 
 

@@ -47,6 +47,7 @@ __all__ = [
     "PLANNER_CONFIGS",
     "make_ensemble",
     "with_realistic_deltas",
+    "ranking_agreement",
     "bench_planner",
     "plan_peak_memory",
     "bench_refit",
@@ -316,8 +317,16 @@ def return_accuracy(cfg: PlannerConfig, ens: ProbabilisticEnsemble, dtype: th.dt
         ev = TrajectoryEvaluator(ens, half_cheetah_reward, None, cfg.num_particles, cfg.propagation, dtype=dt)
         with th.inference_mode():
             results[dt] = ev.evaluate(obs, cand, members, th.Generator().manual_seed(seed + 7))[0]
-    ref, got = results[th.float32], results[dtype]
-    k = cfg.num_elites
+    return ranking_agreement(results[th.float32], results[dtype], cfg.num_elites)
+
+
+def ranking_agreement(ref: th.Tensor, got: th.Tensor, num_elites: int) -> dict[str, float]:
+    """How far returns ``got`` of N candidates are from the reference ``ref`` (both ``(N,)``), as CEM sees them.
+
+    :return: ``rel_error`` = ||got - ref|| / ||ref||, ``error_over_spread`` = RMS error over the std of ``ref``
+        across candidates (what CEM ranks on), ``elite_overlap`` = shared fraction of the top-``num_elites`` sets
+    """
+    k = min(num_elites, ref.numel())
     top_ref = set(ref.topk(k).indices.tolist())
     top_got = set(got.topk(k).indices.tolist())
     return {
