@@ -38,6 +38,7 @@ __all__ = ["PSMPC", "MPC"]
 SelfPSMPC = TypeVar("SelfPSMPC", bound="PSMPC")
 EXPLORATIONS = ("thompson", "none")
 RELABEL_MODES = ("ensemble-mean", "member", "executed", "executed+ensemble-mean", "executed+member")
+LABEL_SOURCES = ("buffer", "actor")
 
 
 class LabelChunk(NamedTuple):
@@ -126,6 +127,10 @@ class PSMPC(BaseAlgorithm):
         since the last fit (the last MPC episode's executed actions and this iteration's relabelled states);
         ``None`` keeps every label (DAgger's aggregation). On Pendulum-v1 (one seed) ``2`` gave 0.88 of the
         planner's return against 0.82 with every label kept, within evaluation noise (docs/benchmarks.md).
+    :param label_from: where the ``label_states_per_iter`` relabelled states come from: ``"buffer"`` (uniformly from
+        D', mostly the planner's and the random phase's states) or ``"actor"`` (DAgger proper: the states the actor
+        visited since the last actor fit, subsampled if more, topped up from the buffer if fewer), which labels the
+        states the actor's own mistakes lead to
     :param policy_kwargs: extra arguments of the policy (``net_arch``, ``activation``, ``optimizer_kwargs``,
         ``actor_net_arch``, ...)
     :param stats_window_size: episodes averaged for the rollout logs
@@ -181,6 +186,7 @@ class PSMPC(BaseAlgorithm):
         label_states_per_iter: int = 100,
         relabel: str = "ensemble-mean",
         label_max_age: int | None = None,
+        label_from: str = "buffer",
         policy_kwargs: dict[str, Any] | None = None,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
@@ -259,10 +265,15 @@ class PSMPC(BaseAlgorithm):
         if label_max_age is not None and label_max_age < 1:
             raise ValueError(f"label_max_age must be >= 1 (actor fits) or None (keep every label), got {label_max_age}")
         self.label_max_age = label_max_age
+        if label_from not in LABEL_SOURCES:
+            raise ValueError(f"label_from must be one of {LABEL_SOURCES}, got {label_from!r}")
+        self.label_from = label_from
         self._act_with = "planner"
         # The actor's data set D' with labels, in chunks tagged by the actor fit they were made before.
         self._distill_chunks: list[LabelChunk] = []
         self._actor_fits = 0
+        # States the actor visited since its last fit, the DAgger states of label_from="actor".
+        self._actor_states: list[np.ndarray] = []
         self.env_id = env_id
         self._n_updates = 0
         self._episodes_since_fit = 0
@@ -425,6 +436,8 @@ class PSMPC(BaseAlgorithm):
         if (~planning).any():
             assert self.policy.actor is not None
             actions[~planning], _ = self.policy.actor.predict(obs[~planning], deterministic=False)
+            if self.label_from == "actor":
+                self._actor_states.append(obs[~planning])
         return actions
 
     def _current_obs(self) -> np.ndarray:
@@ -531,11 +544,12 @@ class PSMPC(BaseAlgorithm):
         assert self.policy.actor is not None
         if self.relabel != "executed" and self.label_states_per_iter > 0:
             rng = np.random.default_rng(np.random.randint(2**31 - 1))
-            states = self.replay_buffer.sample_states(self.label_states_per_iter, rng)
+            states = self._states_to_label(rng)
             began = time.perf_counter()
             labels = self.policy.label_states(states, self.relabel.removeprefix("executed+"))
             self.logger.record("time/label_time_per_state", (time.perf_counter() - began) / len(states))
             self._add_labels(states, labels)
+        self._actor_states = []
         if self.label_max_age is not None:
             max_age = self.label_max_age
             self._distill_chunks = [c for c in self._distill_chunks if self._actor_fits - c.made_at < max_age]
@@ -547,6 +561,16 @@ class PSMPC(BaseAlgorithm):
         nll = self.policy.actor.fit(dataset_states, dataset_labels, self.actor_epochs, self.actor_batch_size)
         self.logger.record("train/actor_nll", nll)
         self.logger.record("train/actor_dataset_size", len(dataset_states))
+
+    def _states_to_label(self, rng: np.random.Generator) -> np.ndarray:
+        n_states = self.label_states_per_iter
+        if not self._actor_states:  # label_from="buffer", or no actor episode yet
+            return self.replay_buffer.sample_states(n_states, rng)
+        visited = np.concatenate(self._actor_states)
+        self._actor_states = []
+        if len(visited) >= n_states:
+            return visited[rng.choice(len(visited), size=n_states, replace=False)]
+        return np.concatenate([visited, self.replay_buffer.sample_states(n_states - len(visited), rng)])
 
     def _add_labels(self, states: np.ndarray, labels: np.ndarray) -> None:
         self._distill_chunks.append(LabelChunk(self._actor_fits, states, labels))
@@ -623,6 +647,7 @@ class PSMPC(BaseAlgorithm):
             "replay_buffer",
             "_plan_state",
             "_distill_chunks",
+            "_actor_states",
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:

@@ -180,6 +180,29 @@ def test_label_max_age_keeps_only_recent_labels(tiny_kwargs) -> None:
         PSMPC("MlpPolicy", "Pendulum-v1", distill=True, label_max_age=0)
 
 
+def test_label_from_actor_labels_the_states_the_actor_visited(tiny_kwargs) -> None:
+    """label_from="actor" (DAgger): relabelled states are states of the actor's episodes; "buffer" draws from all of D'."""
+    distill_kwargs = dict(distill=True, relabel="executed+member", label_states_per_iter=4, actor_epochs=2)
+
+    def relabelled_and_actor_states(label_from: str) -> tuple[list[tuple], set[tuple]]:
+        model = PSMPC("MlpPolicy", "Pendulum-v1", seed=4, label_from=label_from, **distill_kwargs, **tiny_kwargs)
+        model.learn(850)  # 50 random steps, then MPC / actor episode pairs of 200 steps: fits at 400 and 800
+        planner = {tuple(c.states[0].round(5)) for c in model._distill_chunks if len(c.states) == 1}
+        obs = model.replay_buffer.all_transitions().obs.round(5)
+        actor = {tuple(o) for o in obs[model.learning_starts :]} - planner
+        # The first fit (made_at 0) follows the random phase: no actor episode yet, its states come from the buffer.
+        after_actor = [c for c in model._distill_chunks if len(c.states) == 4 and c.made_at >= 1]
+        relabelled = [tuple(s) for c in after_actor for s in c.states.round(5)]
+        return relabelled, actor
+
+    relabelled, actor = relabelled_and_actor_states("actor")
+    assert len(relabelled) >= 8 and all(state in actor for state in relabelled)
+    relabelled, actor = relabelled_and_actor_states("buffer")
+    assert not all(state in actor for state in relabelled)  # uniform over D': planner and random-phase states too
+    with pytest.raises(ValueError, match="label_from"):
+        PSMPC("MlpPolicy", "Pendulum-v1", distill=True, label_from="planner")
+
+
 def test_onnx_export_matches_torch(distilled, tmp_path) -> None:
     import importlib.util
     import pathlib
