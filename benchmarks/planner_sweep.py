@@ -5,7 +5,8 @@
         --configs cem:200:20:3 cem:400:40:5 icem:200:20:3 icem:400:40:5 cem:200:20:5 cem:400:40:3 cem:300:30:4
 
 Trains PSMPC with the env's YAML config for ``--train-steps`` (or loads ``--model``), then, for each
-``optimizer:population:elites:iterations``, runs ``--episodes`` deterministic episodes on an env seeded
+``optimizer:population:elites:iterations[:key=value,...]`` (the optional part: the optimizer's own arguments, e.g.
+``icem:150:15:3:beta=1.0,population_decay=1.0``), runs ``--episodes`` deterministic episodes on an env seeded
 ``seed + 1000`` (the same episodes for every config) and prints the mean return, its ``reward_*`` parts from the
 env's info (Reacher: distance and control), and the planning time per step.
 """
@@ -29,12 +30,14 @@ from sb3_psmpc.planning import make_optimizer
 
 def evaluate(model: PSMPC, env: gym.Env, episodes: int, seed: int) -> dict[str, float]:
     env.reset(seed=seed)
-    began = time.perf_counter()
+    began, evals_before = time.perf_counter(), model.policy.planner.evaluator.model_evaluations
     results = [deterministic_episode(model, env) for _ in range(episodes)]
+    steps = sum(r.steps for r in results)
     summary = {"return": float(np.mean([r.episode_return for r in results]))}
     for key in results[0].reward_parts:
         summary[key] = float(np.mean([r.reward_parts[key] for r in results]))
-    summary["ms_per_step"] = 1e3 * (time.perf_counter() - began) / sum(r.steps for r in results)
+    summary["ms_per_step"] = 1e3 * (time.perf_counter() - began) / steps
+    summary["evals_per_step"] = (model.policy.planner.evaluator.model_evaluations - evals_before) / steps
     return summary
 
 
@@ -60,15 +63,18 @@ def main(argv: list[str] | None = None) -> None:
         model.save(path)
     model = PSMPC.load(path, device="cpu")
     env = gym.make(args.env, max_episode_steps=args.max_episode_steps) if args.max_episode_steps else gym.make(args.env)
-    print("| optimizer | population | elites | iterations | return | parts | ms/step |\n|---|---|---|---|---|---|---|")
+    print("| optimizer | population | elites | iterations | options | return | parts | ms/step | model evals/step |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for config in args.configs:
-        name, population, elites, iterations = config.split(":")
-        model.policy.planner.optimizer = make_optimizer(name, int(population), int(elites), int(iterations))
+        name, population, elites, iterations, *extra = config.split(":")
+        options = {key: float(value) for key, value in (item.split("=") for item in extra[0].split(","))} if extra else {}
+        model.policy.planner.optimizer = make_optimizer(name, int(population), int(elites), int(iterations), **options)
         result = evaluate(model, env, args.episodes, args.seed + 1000)
         parts = ", ".join(f"{k.removeprefix('reward_')} {v:.2f}" for k, v in result.items() if k.startswith("reward_"))
         print(
-            f"| {name} | {population} | {elites} | {iterations} | {result['return']:.2f} | {parts} | "
-            f"{result['ms_per_step']:.0f} |",
+            f"| {name} | {population} | {elites} | {iterations} | {extra[0] if extra else ''} | {result['return']:.2f} | "
+            f"{parts} | "
+            f"{result['ms_per_step']:.0f} | {result['evals_per_step']:.0f} |",
             flush=True,
         )
 
