@@ -549,7 +549,7 @@ class PSMPC(BaseAlgorithm):
             labels = self.policy.label_states(states, self.relabel.removeprefix("executed+"))
             self.logger.record("time/label_time_per_state", (time.perf_counter() - began) / len(states))
             self._add_labels(states, labels)
-        self._actor_states = []
+        self._actor_states = []  # DAgger states are labelled once, by the planner current at this fit
         if self.label_max_age is not None:
             max_age = self.label_max_age
             self._distill_chunks = [c for c in self._distill_chunks if self._actor_fits - c.made_at < max_age]
@@ -566,8 +566,7 @@ class PSMPC(BaseAlgorithm):
         n_states = self.label_states_per_iter
         if not self._actor_states:  # label_from="buffer", or no actor episode yet
             return self.replay_buffer.sample_states(n_states, rng)
-        visited = np.concatenate(self._actor_states)
-        self._actor_states = []
+        visited = np.concatenate(self._actor_states)  # emptied by train_actor once labelled
         if len(visited) >= n_states:
             return visited[rng.choice(len(visited), size=n_states, replace=False)]
         return np.concatenate([visited, self.replay_buffer.sample_states(n_states - len(visited), rng)])
