@@ -346,6 +346,10 @@ def colored_noise(
 class ICEMOptimizer:
     """Improved CEM (Pinneri et al. 2020): coloured noise, decaying population, elites kept and shifted.
 
+    With a small budget, spend it on iterations: on Reacher-v5 5 iterations of 75 candidates (``population_decay=1.0``,
+    ``beta=1.0``) matched the YAML's CEM 400 x 3 at 0.32 of its model evaluations, 3 of 150 did not
+    (docs/benchmarks.md, seventh session).
+
     :param population_size: candidates in the first iteration
     :param num_elites: elites per iteration
     :param iterations: iterations per planning call
