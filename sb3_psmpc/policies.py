@@ -29,6 +29,8 @@ TransitionFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
 #: Seed of the generator that deterministic planning draws its samples from: a fixed seed makes the action a
 #: pure function of the weights, the observation and the state.
 DETERMINISTIC_SEED = 0
+# Where a labelling plan starts (MPCPolicy.label_states).
+LABEL_WARM_STARTS = ("none", "actor")
 
 #: ``"auto"`` (``None`` for the evaluator): bf16 on a CPU with AMX, else fp32 (see
 #: :func:`~sb3_psmpc.planning.auto_planning_dtype`).
@@ -254,7 +256,31 @@ class MPCPolicy(BasePolicy):
         self.plan_calls += n_envs
         return action, next_state
 
-    def label_states(self, states: np.ndarray, relabel: str = "ensemble-mean", chunk: int = 16) -> np.ndarray:
+    @th.inference_mode()
+    def actor_plan(self, obs: th.Tensor, members: th.Tensor) -> th.Tensor:
+        """The actor's own action sequence from each state, ``(N, H, A)``: its deterministic action, then the mean
+        next state of member ``members[i]``, for the planner's horizon (a warm start for labelling plans).
+
+        :param obs: ``(N, obs_dim)`` raw observations
+        :param members: ``(N,)`` member whose mean dynamics each row follows
+        """
+        assert self.actor is not None
+        rows = th.arange(len(obs), device=obs.device)
+        state = obs.float()
+        sequence = []
+        for _ in range(self.planner.horizon):
+            action = self.actor(state, deterministic=True)
+            sequence.append(action)
+            mean, _ = self.ensemble.predict(state, action)
+            next_state = state + mean[members, rows, : self.obs_dim]
+            if self.frozen_obs_dims is not None:
+                next_state[:, self.frozen_obs_dims] = state[:, self.frozen_obs_dims]
+            state = next_state
+        return th.stack(sequence, dim=1)
+
+    def label_states(
+        self, states: np.ndarray, relabel: str = "ensemble-mean", chunk: int = 16, warm_start: str = "none"
+    ) -> np.ndarray:
         """The planner's action at each state, to supervise the actor (Eq. 7).
 
         ``"ensemble-mean"``: the paper's label ``P(x) = 1/M sum_j P_j(x)``, the first actions of M plans, one per
@@ -262,9 +288,17 @@ class MPCPolicy(BasePolicy):
         of one random member (1/M of the cost).
 
         :param states: ``(N, obs_dim)`` raw observations
+        :param warm_start: where each labelling plan starts: ``"none"`` (the middle of the bounds, as a fresh
+            episode's first plan) or ``"actor"`` (the actor's own sequence through that plan's member,
+            :meth:`actor_plan`): a label then costs the same CEM iterations but starts, like an executed plan, from
+            a sequence that already acts, instead of from nothing
         """
         if relabel not in ("ensemble-mean", "member"):
             raise ValueError(f"relabel must be 'ensemble-mean' or 'member' here, got {relabel!r}")
+        if warm_start not in LABEL_WARM_STARTS:
+            raise ValueError(f"warm_start must be one of {LABEL_WARM_STARTS}, got {warm_start!r}")
+        if warm_start == "actor" and self.actor is None:
+            raise ValueError("warm_start='actor' needs a distilled actor (distill=True)")
         n_members = self.ensemble_size
         labels = []
         for start in range(0, len(states), chunk):
@@ -274,12 +308,12 @@ class MPCPolicy(BasePolicy):
                 members = np.tile(np.arange(n_members), len(block))
             else:
                 obs, members = block, np.random.randint(n_members, size=len(block))
-            result = self.planner.plan(
-                th.as_tensor(obs, device=self.device),
-                self.planner.initial_mean(len(obs)),
-                None,
-                th.as_tensor(members, device=self.device),
-            )
+            obs_t, members_t = th.as_tensor(obs, device=self.device), th.as_tensor(members, device=self.device)
+            if warm_start == "actor":
+                init_mean = self.actor_plan(obs_t, members_t)
+            else:
+                init_mean = self.planner.initial_mean(len(obs))
+            result = self.planner.plan(obs_t, init_mean, None, members_t)
             first = th.maximum(th.minimum(result.solution[:, 0], self.action_high), self.action_low)
             if relabel == "ensemble-mean":
                 first = first.reshape(len(block), n_members, -1).mean(dim=1)

@@ -30,7 +30,7 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_psmpc.buffers import TransitionBuffer
 from sb3_psmpc.dynamics import HOLDOUT_SELECTIONS, LOSS_TYPES
-from sb3_psmpc.policies import ActorPolicy, MPCPolicy, PlanState
+from sb3_psmpc.policies import LABEL_WARM_STARTS, ActorPolicy, MPCPolicy, PlanState
 from sb3_psmpc.rewards import GoalEnvReward, get_reward_spec, goal_layout, is_goal_space, resolve_reward_fn
 
 __all__ = ["PSMPC", "MPC"]
@@ -131,6 +131,9 @@ class PSMPC(BaseAlgorithm):
         D', mostly the planner's and the random phase's states) or ``"actor"`` (DAgger proper: the states the actor
         visited since the last actor fit, subsampled if more, topped up from the buffer if fewer), which labels the
         states the actor's own mistakes lead to
+    :param label_warm_start: where the planner's labelling plans start: ``"none"`` (the middle of the bounds: a
+        cold plan, weaker than the warm-started plans the planner acts with) or ``"actor"`` (the actor's own action
+        sequence rolled through the labelling member's mean dynamics; the same CEM cost per label)
     :param policy_kwargs: extra arguments of the policy (``net_arch``, ``activation``, ``optimizer_kwargs``,
         ``actor_net_arch``, ...)
     :param stats_window_size: episodes averaged for the rollout logs
@@ -187,6 +190,7 @@ class PSMPC(BaseAlgorithm):
         relabel: str = "ensemble-mean",
         label_max_age: int | None = None,
         label_from: str = "buffer",
+        label_warm_start: str = "none",
         policy_kwargs: dict[str, Any] | None = None,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
@@ -268,6 +272,9 @@ class PSMPC(BaseAlgorithm):
         if label_from not in LABEL_SOURCES:
             raise ValueError(f"label_from must be one of {LABEL_SOURCES}, got {label_from!r}")
         self.label_from = label_from
+        if label_warm_start not in LABEL_WARM_STARTS:
+            raise ValueError(f"label_warm_start must be one of {LABEL_WARM_STARTS}, got {label_warm_start!r}")
+        self.label_warm_start = label_warm_start
         self._act_with = "planner"
         # The actor's data set D' with labels, in chunks tagged by the actor fit they were made before.
         self._distill_chunks: list[LabelChunk] = []
@@ -546,7 +553,7 @@ class PSMPC(BaseAlgorithm):
             rng = np.random.default_rng(np.random.randint(2**31 - 1))
             states = self._states_to_label(rng)
             began = time.perf_counter()
-            labels = self.policy.label_states(states, self.relabel.removeprefix("executed+"))
+            labels = self.policy.label_states(states, self.relabel.removeprefix("executed+"), warm_start=self.label_warm_start)
             self.logger.record("time/label_time_per_state", (time.perf_counter() - began) / len(states))
             self._add_labels(states, labels)
         self._actor_states = []  # DAgger states are labelled once, by the planner current at this fit

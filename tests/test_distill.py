@@ -203,6 +203,53 @@ def test_label_from_actor_labels_the_states_the_actor_visited(tiny_kwargs) -> No
         PSMPC("MlpPolicy", "Pendulum-v1", distill=True, label_from="planner")
 
 
+def test_actor_plan_follows_the_actor_through_each_member(distilled) -> None:
+    """actor_plan: the actor's action, then its action at the named member's mean next state, for H steps."""
+    policy = distilled.policy
+    obs = th.as_tensor(np.random.default_rng(5).uniform(-1, 1, size=(4, 3)).astype(np.float32))
+    members = th.tensor([0, 1, 0, 1])
+    sequence = policy.actor_plan(obs, members)
+    assert sequence.shape == (4, policy.planner.horizon, 1)
+    with th.no_grad():
+        first = policy.actor(obs, deterministic=True)
+        mean, _ = policy.ensemble.predict(obs, first)
+        second = policy.actor(obs + mean[members, th.arange(4), :3], deterministic=True)
+        other = policy.actor(obs + mean[1 - members, th.arange(4), :3], deterministic=True)
+    th.testing.assert_close(sequence[:, 0], first)
+    th.testing.assert_close(sequence[:, 1], second)
+    assert not th.allclose(sequence[:, 1], other)  # the members' dynamics differ, and each row follows its own
+
+
+def test_label_warm_start_actor_starts_each_labelling_plan_from_the_actor(distilled, monkeypatch) -> None:
+    policy = distilled.policy
+    states = np.random.default_rng(6).uniform(-1, 1, size=(5, 3)).astype(np.float32)
+    starts: list[th.Tensor] = []
+    plan = policy.planner.plan
+
+    def recording_plan(obs, init_mean, *args, **kwargs):
+        starts.append((obs.clone(), init_mean.clone(), args[1].clone()))
+        return plan(obs, init_mean, *args, **kwargs)
+
+    monkeypatch.setattr(policy.planner, "plan", recording_plan)
+    labels = policy.label_states(states, "member", warm_start="actor")
+    assert labels.shape == (5, 1) and len(starts) == 1
+    obs, init_mean, members = starts[0]
+    th.testing.assert_close(init_mean, policy.actor_plan(obs, members))
+    policy.label_states(states, "member")
+    mid = (policy.action_low + policy.action_high) / 2
+    assert th.equal(starts[1][1], mid.expand_as(starts[1][1]))  # "none": the cold start of a fresh episode
+    with pytest.raises(ValueError, match="warm_start"):
+        policy.label_states(states, "member", warm_start="planner")
+    with pytest.raises(ValueError, match="label_warm_start"):
+        PSMPC("MlpPolicy", "Pendulum-v1", distill=True, label_warm_start="planner")
+
+
+def test_label_warm_start_survives_save_and_load(tiny_kwargs, tmp_path) -> None:
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=1, distill=True, label_warm_start="actor", **tiny_kwargs)
+    model.save(tmp_path / "m.zip")
+    assert PSMPC.load(tmp_path / "m.zip").label_warm_start == "actor"
+
+
 def test_onnx_export_matches_torch(distilled, tmp_path) -> None:
     import importlib.util
     import pathlib
