@@ -41,6 +41,8 @@ __all__ = [
 #: ``psmpc-actor`` is PSMPC with ``distill=True``: its rows hold the actor's evaluations under ``psmpc-actor`` and
 #: the same run's planner under ``psmpc-actor/planner`` (the paper's Fig. 5 compares the two).
 ALGOS = ("psmpc", "mpc", "sac", "psmpc-actor")
+# The eval env of seed s is seeded s + EVAL_SEED_OFFSET (and re-seeded so at every evaluation).
+EVAL_SEED_OFFSET = 1000
 
 
 @dataclass
@@ -161,6 +163,10 @@ class TimedEvalCallback(BaseCallback):
         self.start = time.perf_counter()
 
     def _evaluate_one(self, policy: Any, algo: str, train_seconds: float, log_key: str) -> None:
+        # Every evaluation (each eval point, the planner and the actor of one point, every algorithm of a seed)
+        # starts from the same n_eval_episodes initial states: returns vary more between Pendulum's start
+        # states than between the policies compared.
+        self.eval_env.seed(self.spec.seed + EVAL_SEED_OFFSET)
         returns, _ = evaluate_policy(
             policy, self.eval_env, n_eval_episodes=self.spec.n_eval_episodes, deterministic=True, return_episode_rewards=True
         )
@@ -191,7 +197,9 @@ class TimedEvalCallback(BaseCallback):
         self.eval_seconds += time.perf_counter() - began
 
     def _on_step(self) -> bool:
-        if self.spec.eval_freq > 0 and self.n_calls % self.spec.eval_freq == 0:
+        # The budget's own evaluation waits until learn() returns (run_one): on the last step a PSMPC episode has
+        # ended but its refit and actor fit have not run yet, so scoring here would score the model before them.
+        if self.spec.eval_freq > 0 and self.n_calls % self.spec.eval_freq == 0 and self.num_timesteps < self.spec.budget:
             self.evaluate()
         return True
 
@@ -206,13 +214,13 @@ def run_one(spec: RunSpec) -> list[EvalRow]:
     if os.environ.get("SB3_PSMPC_THREADS"):
         th.set_num_threads(int(os.environ["SB3_PSMPC_THREADS"]))
     env = make_vec_env(spec.env_id, n_envs=1, seed=spec.seed)
-    eval_env = make_vec_env(spec.env_id, n_envs=1, seed=spec.seed + 1000)
+    eval_env = make_vec_env(spec.env_id, n_envs=1, seed=spec.seed + EVAL_SEED_OFFSET)
     rows: list[EvalRow] = []
     callback = TimedEvalCallback(spec, eval_env, rows)
     model = _make_model(spec, env)
     model.learn(spec.budget, callback=callback)
     if not rows or rows[-1].timesteps != model.num_timesteps:
-        callback.evaluate()
+        callback.evaluate()  # the model learn() returned, after its last update
     if spec.log_dir:
         model.save(os.path.join(spec.log_dir, f"{spec.algo}_{spec.env_id.replace('/', '_')}_{spec.seed}"))
     return rows

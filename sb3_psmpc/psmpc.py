@@ -401,7 +401,7 @@ class PSMPC(BaseAlgorithm):
             if self.num_timesteps < self.learning_starts:
                 actions = np.stack([self.action_space.sample() for _ in range(self.env.num_envs)])  # line 1: random
             else:
-                if not bool(self.policy.ensemble.fitted) or self._episodes_since_fit >= self._episodes_per_iteration:
+                if self._refit_due():
                     callback.on_rollout_end()
                     self.train()  # lines 2 and 13: fit the M networks on D' (Eq. 5)
                     if self.distill:
@@ -411,8 +411,17 @@ class PSMPC(BaseAlgorithm):
             if not self._step_env(actions, callback, log_interval):  # lines 7 and 11: act, augment D'
                 break
         callback.on_rollout_end()
+        if self.num_timesteps >= max(total_timesteps, self.learning_starts) and self._refit_due():
+            # The budget ended with an iteration: fit on its data now, not at the next learn(), so the model
+            # returned (and saved, and evaluated) has learned from every episode it collected.
+            self.train()
+            if self.distill:
+                self.train_actor()
         callback.on_training_end()
         return self
+
+    def _refit_due(self) -> bool:
+        return not bool(self.policy.ensemble.fitted) or self._episodes_since_fit >= self._episodes_per_iteration
 
     @property
     def _episodes_per_iteration(self) -> int:

@@ -132,3 +132,32 @@ def test_quickstart_extra_installs_what_the_main_job_uses() -> None:
     assert "--log-dir" in main_args  # so the job logs to TensorBoard
     names = {re.split(r"[<>=\[ ]", dep.strip().strip('"'))[0] for dep in plots_line.group(1).split(",")}
     assert {"tensorboard", "matplotlib"} <= names
+
+
+def test_the_budget_is_evaluated_after_learns_last_update(monkeypatch) -> None:
+    """A PSMPC episode that ends on the budget's last step is refitted inside learn(); the budget's score must see it."""
+    from sb3_psmpc import compare
+
+    seen: list[tuple[int, int]] = []
+    evaluate = compare.TimedEvalCallback.evaluate
+
+    def recording_evaluate(self) -> None:
+        seen.append((self.model.num_timesteps, self.model._n_updates))
+        evaluate(self)
+
+    monkeypatch.setattr(compare.TimedEvalCallback, "evaluate", recording_evaluate)
+    # learning_starts 200 = one random episode, fitted when it ends; the MPC episode ending at 400 is fitted too.
+    spec = RunSpec("psmpc", "Pendulum-v1", 0, 400, 200, 1, {**TINY, "learning_starts": 200, "train_freq": 1})
+    rows = compare.run_one(spec)
+    assert [r.timesteps for r in rows] == [200, 400]
+    assert seen == [(200, 0), (400, 2)]  # mid-run: before the episode's fit; the budget: after the last one
+
+
+def test_every_evaluation_starts_from_the_same_states() -> None:
+    """SAC before its learning_starts never updates: with the eval env re-seeded, both evaluations must agree."""
+    from sb3_psmpc import compare
+
+    spec = RunSpec("sac", "Pendulum-v1", 3, 400, 200, 2, {"learning_starts": 1000})
+    rows = compare.run_one(spec)
+    assert [r.timesteps for r in rows] == [200, 400]
+    assert rows[0].eval_mean == rows[1].eval_mean and rows[0].eval_std == rows[1].eval_std
