@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from sb3_psmpc.compare import RunSpec, deterministic_episode, read_earlier_results, run_many, write_csv
+from sb3_psmpc.compare import EVAL_SEED_OFFSET, RunSpec, deterministic_episode, read_earlier_results, run_many, write_csv
 
 BUDGETS = {"Pendulum-v1": 2_000, "InvertedPendulum-v5": 3_000, "Reacher-v5": 5_000, "sb3_psmpc/Arm7DoFReach-v0": 15_000}
 
@@ -37,8 +37,9 @@ class UniformActions:
         return self.action_space.sample(), state
 
 
-def random_return(env_id: str, episodes: int = 10, seed: int = 1000) -> float:
-    """Mean return of uniformly random actions on the eval env's seeding (the baseline of "90% from random")."""
+def random_return(env_id: str, episodes: int = 10, seed: int = EVAL_SEED_OFFSET) -> float:
+    """Mean return of uniformly random actions on the eval env's seeding (the baseline of "90% from random"):
+    from the same start states as every evaluation of the run whose eval env is seeded ``seed``."""
     import gymnasium as gym
 
     import sb3_psmpc.envs  # noqa: F401
@@ -170,7 +171,8 @@ def main(argv: list[str] | None = None) -> None:
         "| ratio |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
-    random_returns = {env_id: random_return(env_id) for env_id in sorted({r[0] for r in lat_rows})}
+    # Per run: the harness re-seeds each run's eval env (seed + EVAL_SEED_OFFSET) at every evaluation.
+    random_returns = {(env_id, seed): random_return(env_id, seed=seed + EVAL_SEED_OFFSET) for env_id, seed, *_ in lat_rows}
     for env_id, seed, actor_s, planner_s, ratio in lat_rows:
         final = max(r.timesteps for r in rows if r.env_id == env_id and r.seed == seed)
         planner = next(
@@ -181,7 +183,7 @@ def main(argv: list[str] | None = None) -> None:
         actor = next(
             r.eval_mean for r in rows if (r.env_id, r.seed, r.timesteps, r.algo) == (env_id, seed, final, "psmpc-actor")
         )
-        base = random_returns[env_id]
+        base = random_returns[(env_id, seed)]
         frac = (actor - base) / (planner - base) if planner != base else float("nan")
         lines.append(
             f"| {env_id} | {seed} | {planner:.1f} | {actor:.1f} | {base:.1f} | {frac:.2f} | {actor_s:.2e} | {planner_s:.3f} | "
