@@ -3,7 +3,9 @@
 ``python -m sb3_psmpc.compare --algos psmpc mpc sac --envs Pendulum-v1 --seeds 0 1 2 --out results/pendulum``
 
 Every run is an independent job (algo, env, seed, budget) executed in a local process pool. Each evaluation is
-``n_eval_episodes`` deterministic episodes on a separately seeded env; the wall-clock recorded beside it
+``n_eval_episodes`` deterministic episodes on a separately seeded env, re-seeded before every evaluation, so that
+all evaluations of a seed (each eval point, the planner and the actor, every algorithm) face the same start states;
+the budget itself is scored on the model ``learn`` returns. The wall-clock recorded beside each evaluation
 excludes the time spent evaluating, so curves against seconds show training cost only.
 """
 
