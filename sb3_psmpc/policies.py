@@ -464,24 +464,41 @@ class ActorPolicy(BasePolicy):
             return self._numpy_action(observation), state
         return super().predict(observation, state, episode_start, deterministic)
 
+    def _apply(self, fn, recurse=True):  # type: ignore[no-untyped-def]
+        self._numpy_cache_versions = None  # .to()/.double() may swap tensors without a version bump
+        return super()._apply(fn, recurse)
+
     def _numpy_weights(self) -> list[np.ndarray]:
-        tensors = [*self.parameters(), self.obs_mean, self.obs_std, self.action_low, self.action_high]
+        """The deterministic MLP as NumPy arrays, with the observation normaliser folded into the first layer and
+        the action rescaling into the output (both exact up to float rounding); rebuilt when a weight changes."""
+        tensors = getattr(self, "_numpy_tensors", None)
+        if tensors is None:
+            tensors = self._numpy_tensors = [*self.parameters(), *self.buffers()]
         versions = tuple(t._version for t in tensors)
         if getattr(self, "_numpy_cache_versions", None) != versions:
             linears = [m for m in self.body if isinstance(m, th.nn.Linear)] + [self.head]
             weights = []
             for linear in linears:
-                weights += [linear.weight.detach().numpy().T.copy(), linear.bias.detach().numpy().copy()]
+                weights += [linear.weight.detach().double().numpy().T.copy(), linear.bias.detach().double().numpy().copy()]
+            # ((x - m) / s) W + b = x (W / s^T) + (b - (m / s) W)
+            obs_mean, obs_std = self.obs_mean.double().numpy(), self.obs_std.double().numpy()
+            weights[1] = weights[1] - (obs_mean / obs_std) @ weights[0]
+            weights[0] = weights[0] / obs_std[:, None]
             # Only the mean half of the head is needed for deterministic actions.
             weights[-2], weights[-1] = weights[-2][:, : self.action_dim].copy(), weights[-1][: self.action_dim].copy()
-            extras = [self.obs_mean, self.obs_std, self.action_low, self.action_high]
-            self._numpy_cache = weights + [t.detach().numpy().copy() for t in extras]
-            self._numpy_cache_versions = versions
+            low, high = self.action_low.double().numpy(), self.action_high.double().numpy()
+            half_range = (high - low) / 2.0
+            self._numpy_cache = [w.astype(np.float32) for w in weights] + [
+                half_range.astype(np.float32),
+                (low + half_range).astype(np.float32),
+            ]
+            self._numpy_tensors = [*self.parameters(), *self.buffers()]
+            self._numpy_cache_versions = tuple(t._version for t in self._numpy_tensors)
         return self._numpy_cache
 
     def _numpy_action(self, observation: np.ndarray) -> np.ndarray:
-        *weights, obs_mean, obs_std, low, high = self._numpy_weights()
-        hidden = (observation.reshape(-1, obs_mean.shape[0]).astype(np.float32) - obs_mean) / obs_std
+        *weights, half_range, middle = self._numpy_weights()
+        hidden = observation.reshape(-1, weights[0].shape[0]).astype(np.float32, copy=False)
         for layer in range(0, len(weights) - 2, 2):
             hidden = hidden @ weights[layer] + weights[layer + 1]
             if self.activation == "relu":
@@ -492,8 +509,8 @@ class ActorPolicy(BasePolicy):
                 hidden = hidden / (1.0 + np.exp(-hidden))
             else:  # elu
                 hidden = np.where(hidden > 0, hidden, np.expm1(np.minimum(hidden, 0.0)))
-        unit = np.clip(np.tanh(hidden @ weights[-2] + weights[-1]), -1.0, 1.0)
-        action = (low + (unit + 1.0) * (high - low) / 2.0).astype(np.float32)
+        unit = np.tanh(hidden @ weights[-2] + weights[-1])  # in [-1, 1]: the torch path's clamp is a no-op here
+        action = unit * half_range + middle
         return action[0] if observation.shape == self.observation_space.shape else action
 
     def fit(self, states: np.ndarray, labels: np.ndarray, epochs: int = 20, batch_size: int = 256) -> float:
