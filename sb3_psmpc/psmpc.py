@@ -417,6 +417,7 @@ class PSMPC(BaseAlgorithm):
             self.train()
             if self.distill:
                 self.train_actor()
+            self.logger.dump(step=self.num_timesteps)  # this fit's losses, as the episodes' dumps carry the others
         callback.on_training_end()
         return self
 
