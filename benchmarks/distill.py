@@ -51,6 +51,11 @@ def random_return(env_id: str, episodes: int = 10, seed: int = EVAL_SEED_OFFSET)
     return float(np.mean([deterministic_episode(agent, env).episode_return for _ in range(episodes)]))
 
 
+def fraction_from_random(actor: float, planner: float, random: float) -> float:
+    """The actor's share of the planner's return, both measured from the random policy's (issue #3's target)."""
+    return (actor - random) / (planner - random) if planner != random else float("nan")
+
+
 def latency(model_path: str, env_id: str, n_actor: int = 1000, n_planner: int = 20) -> tuple[float, float]:
     """Median seconds per single-observation action of the actor and of the planner."""
     import gymnasium as gym
@@ -184,7 +189,7 @@ def main(argv: list[str] | None = None) -> None:
             r.eval_mean for r in rows if (r.env_id, r.seed, r.timesteps, r.algo) == (env_id, seed, final, "psmpc-actor")
         )
         base = random_returns[(env_id, seed)]
-        frac = (actor - base) / (planner - base) if planner != base else float("nan")
+        frac = fraction_from_random(actor, planner, base)
         lines.append(
             f"| {env_id} | {seed} | {planner:.1f} | {actor:.1f} | {base:.1f} | {frac:.2f} | {actor_s:.2e} | {planner_s:.3f} | "
             f"{ratio:.0f}x |"

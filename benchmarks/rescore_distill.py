@@ -14,11 +14,10 @@ import os
 import re
 
 import numpy as np
-from distill import random_return
+from distill import fraction_from_random, random_return
 from stable_baselines3.common.env_util import make_vec_env
-from stable_baselines3.common.evaluation import evaluate_policy
 
-from sb3_psmpc.compare import EVAL_SEED_OFFSET
+from sb3_psmpc.compare import EVAL_SEED_OFFSET, seeded_evaluation
 
 
 def parse_name(path: str) -> tuple[str, int]:
@@ -51,16 +50,12 @@ def main(argv: list[str] | None = None) -> None:
         if model.actor is None:
             raise ValueError(f"{path} holds no distilled actor")
         eval_env = make_vec_env(env_id, n_envs=1, seed=seed + EVAL_SEED_OFFSET)
-        means = []
-        for policy in (model.policy, model.actor):
-            eval_env.seed(seed + EVAL_SEED_OFFSET)
-            returns, _ = evaluate_policy(
-                policy, eval_env, n_eval_episodes=args.n_eval_episodes, deterministic=True, return_episode_rewards=True
-            )
-            means.append(float(np.mean(returns)))
+        planner, actor = (
+            float(np.mean(seeded_evaluation(policy, eval_env, seed, args.n_eval_episodes)))
+            for policy in (model.policy, model.actor)
+        )
         base = random_return(env_id, args.n_eval_episodes, seed + EVAL_SEED_OFFSET)
-        planner, actor = means
-        frac = (actor - base) / (planner - base) if planner != base else float("nan")
+        frac = fraction_from_random(actor, planner, base)
         print(f"| {path} | {env_id} | {seed} | {planner:.2f} | {actor:.2f} | {base:.2f} | {frac:.2f} |", flush=True)
 
 

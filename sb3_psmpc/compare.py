@@ -30,6 +30,7 @@ __all__ = [
     "EvalRow",
     "EpisodeResult",
     "deterministic_episode",
+    "seeded_evaluation",
     "TimedEvalCallback",
     "run_one",
     "run_many",
@@ -124,6 +125,21 @@ def deterministic_episode(
     return EpisodeResult(total, steps, dict(info), parts)
 
 
+def seeded_evaluation(policy: Any, eval_env: Any, seed: int, n_eval_episodes: int) -> list[float]:
+    """Returns of ``n_eval_episodes`` deterministic episodes from the start states of the eval seeding of ``seed``.
+
+    The env is re-seeded first, so every evaluation of a seed (each eval point, the planner and the actor, every
+    algorithm) faces the same start states: returns vary more between Pendulum's start states than between the
+    policies compared.
+    """
+    eval_env.seed(seed + EVAL_SEED_OFFSET)
+    returns, _ = evaluate_policy(
+        policy, eval_env, n_eval_episodes=n_eval_episodes, deterministic=True, return_episode_rewards=True
+    )
+    assert isinstance(returns, list)  # return_episode_rewards=True
+    return [float(r) for r in returns]
+
+
 def _make_model(spec: RunSpec, env: Any) -> Any:
     if spec.algo in ("psmpc", "mpc", "psmpc-actor"):
         from sb3_psmpc import MPC, PSMPC, load_hyperparams
@@ -165,13 +181,7 @@ class TimedEvalCallback(BaseCallback):
         self.start = time.perf_counter()
 
     def _evaluate_one(self, policy: Any, algo: str, train_seconds: float, log_key: str) -> None:
-        # Every evaluation (each eval point, the planner and the actor of one point, every algorithm of a seed)
-        # starts from the same n_eval_episodes initial states: returns vary more between Pendulum's start
-        # states than between the policies compared.
-        self.eval_env.seed(self.spec.seed + EVAL_SEED_OFFSET)
-        returns, _ = evaluate_policy(
-            policy, self.eval_env, n_eval_episodes=self.spec.n_eval_episodes, deterministic=True, return_episode_rewards=True
-        )
+        returns = seeded_evaluation(policy, self.eval_env, self.spec.seed, self.spec.n_eval_episodes)
         self.rows.append(
             EvalRow(
                 algo,

@@ -465,17 +465,15 @@ class ActorPolicy(BasePolicy):
         return super().predict(observation, state, episode_start, deterministic)
 
     def _apply(self, fn, recurse=True):  # type: ignore[no-untyped-def]
-        self._numpy_cache_versions = None  # .to()/.double() may swap tensors without a version bump
+        self._numpy_tensors = None  # .to()/.double() may swap tensors without a version bump: rebuild
         return super()._apply(fn, recurse)
 
     def _numpy_weights(self) -> list[np.ndarray]:
         """The deterministic MLP as NumPy arrays, with the observation normaliser folded into the first layer and
         the action rescaling into the output (both exact up to float rounding); rebuilt when a weight changes."""
         tensors = getattr(self, "_numpy_tensors", None)
-        if tensors is None:
-            tensors = self._numpy_tensors = [*self.parameters(), *self.buffers()]
-        versions = tuple(t._version for t in tensors)
-        if getattr(self, "_numpy_cache_versions", None) != versions:
+        versions: tuple[int, ...] | None = getattr(self, "_numpy_cache_versions", None)
+        if tensors is None or versions != tuple(t._version for t in tensors):
             linears = [m for m in self.body if isinstance(m, th.nn.Linear)] + [self.head]
             weights = []
             for linear in linears:

@@ -403,9 +403,7 @@ class PSMPC(BaseAlgorithm):
             else:
                 if self._refit_due():
                     callback.on_rollout_end()
-                    self.train()  # lines 2 and 13: fit the M networks on D' (Eq. 5)
-                    if self.distill:
-                        self.train_actor()  # line 14: fit pi to planner labels on states of D' (Eq. 7)
+                    self._fit_iteration()
                     callback.on_rollout_start()
                 actions = self._collect_actions()  # lines 4-6 (planner, member j) and 9-10 (actor samples)
             if not self._step_env(actions, callback, log_interval):  # lines 7 and 11: act, augment D'
@@ -414,15 +412,18 @@ class PSMPC(BaseAlgorithm):
         if self.num_timesteps >= max(total_timesteps, self.learning_starts) and self._refit_due():
             # The budget ended with an iteration: fit on its data now, not at the next learn(), so the model
             # returned (and saved, and evaluated) has learned from every episode it collected.
-            self.train()
-            if self.distill:
-                self.train_actor()
+            self._fit_iteration()
             self.logger.dump(step=self.num_timesteps)  # this fit's losses, as the episodes' dumps carry the others
         callback.on_training_end()
         return self
 
     def _refit_due(self) -> bool:
         return not bool(self.policy.ensemble.fitted) or self._episodes_since_fit >= self._episodes_per_iteration
+
+    def _fit_iteration(self) -> None:
+        self.train()  # lines 2 and 13: fit the M networks on D' (Eq. 5)
+        if self.distill:
+            self.train_actor()  # line 14: fit pi to planner labels on states of D' (Eq. 7)
 
     @property
     def _episodes_per_iteration(self) -> int:

@@ -223,7 +223,7 @@ def test_actor_plan_follows_the_actor_through_each_member(distilled) -> None:
 def test_label_warm_start_actor_starts_each_labelling_plan_from_the_actor(distilled, monkeypatch) -> None:
     policy = distilled.policy
     states = np.random.default_rng(6).uniform(-1, 1, size=(5, 3)).astype(np.float32)
-    starts: list[th.Tensor] = []
+    starts: list[tuple[th.Tensor, th.Tensor, th.Tensor]] = []  # (obs, initial mean, members) of each plan call
     plan = policy.planner.plan
 
     def recording_plan(obs, init_mean, *args, **kwargs):
