@@ -254,6 +254,14 @@ def _clip(x: th.Tensor, low: th.Tensor, high: th.Tensor) -> th.Tensor:
     return th.maximum(th.minimum(x, high), low)
 
 
+def _with_proposals(samples: th.Tensor, proposals: th.Tensor | None, low: th.Tensor, high: th.Tensor) -> th.Tensor:
+    """The sampled candidates ``(E, N, H, A)`` followed by fixed ``proposals`` ``(E, P, H, A)`` (clipped to the
+    bounds), which every iteration scores again: a policy's own plan competes with the samples for the elites."""
+    if proposals is None or proposals.shape[1] == 0:
+        return samples
+    return th.cat([samples, _clip(proposals.to(samples.dtype), low, high)], dim=1)
+
+
 class CEMOptimizer:
     """Cross-entropy method over action sequences (Algorithm 1), PETS-style.
 
@@ -297,6 +305,7 @@ class CEMOptimizer:
         high: th.Tensor,
         kept_elites: th.Tensor | None = None,
         generator: th.Generator | None = None,
+        proposals: th.Tensor | None = None,
     ) -> PlanResult:
         mean = init_mean.clone()
         var = ((high - low) ** 2 / 16.0).expand_as(mean).clone()
@@ -311,6 +320,7 @@ class CEMOptimizer:
                 std = th.sqrt(var)
             noise = th.randn(n_envs, self.population_size, horizon, act_dim, generator=generator, device=mean.device)
             samples = _clip(mean[:, None] + std[:, None] * noise.clamp_(-2.0, 2.0), low, high)
+            samples = _with_proposals(samples, proposals, low, high)
             values = objective(samples)
             elite_idx = values.topk(self.num_elites, dim=1).indices
             elites = samples.gather(1, elite_idx[:, :, None, None].expand(-1, -1, horizon, act_dim))
@@ -398,6 +408,7 @@ class ICEMOptimizer:
         high: th.Tensor,
         kept_elites: th.Tensor | None = None,
         generator: th.Generator | None = None,
+        proposals: th.Tensor | None = None,
     ) -> PlanResult:
         n_envs, horizon, act_dim = init_mean.shape
         device = init_mean.device
@@ -419,6 +430,7 @@ class ICEMOptimizer:
                 extra.append(mean[:, None])  # iCEM adds the mean itself on the last iteration
             if extra:
                 samples = th.cat([samples, *extra], dim=1)
+            samples = _with_proposals(samples, proposals, low, high)
             values = objective(samples)
             k = min(self.num_elites, samples.shape[1])
             top = values.topk(k, dim=1)
@@ -452,10 +464,11 @@ class RandomShootingOptimizer:
         high: th.Tensor,
         kept_elites: th.Tensor | None = None,
         generator: th.Generator | None = None,
+        proposals: th.Tensor | None = None,
     ) -> PlanResult:
         n_envs, horizon, act_dim = init_mean.shape
         uniform = th.rand(n_envs, self.population_size, horizon, act_dim, generator=generator, device=init_mean.device)
-        samples = low + (high - low) * uniform
+        samples = _with_proposals(low + (high - low) * uniform, proposals, low, high)
         values = objective(samples)
         best = values.argmax(dim=1)
         solution = samples[th.arange(n_envs, device=init_mean.device), best]
@@ -519,12 +532,15 @@ class Planner:
         kept_elites: th.Tensor | None = None,
         members: th.Tensor | None = None,
         generator: th.Generator | None = None,
+        proposals: th.Tensor | None = None,
     ) -> PlanResult:
         """Optimise action sequences for every env at once.
 
         :param obs: ``(E, obs_dim)``
         :param init_mean: ``(E, H, A)`` starting mean (already shifted by the caller)
         :param members: ``(E,)`` member per env for Thompson sampling, or ``None``
+        :param proposals: ``(E, P, H, A)`` fixed sequences added to every iteration's candidates (the distilled
+            actor's plan, TD-MPC2-style), or ``None``
         """
         low, high = self.action_low, self.action_high
         # The model does not change during one plan: gather and fold its weights once for all iterations (and
@@ -534,4 +550,4 @@ class Planner:
         def objective(samples: th.Tensor) -> th.Tensor:
             return self.evaluator.evaluate(obs, samples, members, generator, weights)
 
-        return self.optimizer.optimize(objective, init_mean, low, high, kept_elites, generator)
+        return self.optimizer.optimize(objective, init_mean, low, high, kept_elites, generator, proposals)

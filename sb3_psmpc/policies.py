@@ -65,6 +65,9 @@ class MPCPolicy(BasePolicy):
     :param frozen_obs_dims: observation dims the planner keeps fixed over the horizon (a GoalEnv's desired goal)
     :param actor_kwargs: arguments of the distilled :class:`ActorPolicy` (``net_arch``, ``learning_rate``, ...);
         ``None``: no actor (distillation off)
+    :param plan_with_actor: add the actor's own action sequence (:meth:`actor_plan`) to every CEM iteration's
+        candidates, so the plan is never scored worse under the model than what the actor would do (TD-MPC2's
+        policy prior); needs an actor
     """
 
     # Registered as buffers in __init__; declared here so type checkers see tensors, not ``Tensor | Module``.
@@ -96,8 +99,11 @@ class MPCPolicy(BasePolicy):
         weight_decay: float = 5e-5,
         actor_kwargs: dict[str, Any] | None = None,
         frozen_obs_dims: list[int] | None = None,
+        plan_with_actor: bool = False,
     ) -> None:
         super().__init__(observation_space, action_space)
+        if plan_with_actor and actor_kwargs is None:
+            raise ValueError("plan_with_actor=True needs a distilled actor: construct the model with distill=True")
         assert isinstance(observation_space, spaces.Box) and isinstance(action_space, spaces.Box)
         if propagation not in PROPAGATIONS or propagation == "fixed":
             raise ValueError(f"propagation must be one of {[p for p in PROPAGATIONS if p != 'fixed']}, got {propagation!r}")
@@ -145,6 +151,7 @@ class MPCPolicy(BasePolicy):
         self.plan_seconds = 0.0
         self.plan_calls = 0
         self.actor_kwargs = dict(actor_kwargs) if actor_kwargs is not None else None
+        self.plan_with_actor = plan_with_actor
         # The distilled policy (Sec. IV-C); a submodule, so its weights are part of this policy's state dict.
         self.actor: ActorPolicy | None = (
             ActorPolicy(observation_space, action_space, **self.actor_kwargs) if self.actor_kwargs is not None else None
@@ -174,6 +181,7 @@ class MPCPolicy(BasePolicy):
             weight_decay=self.weight_decay,
             actor_kwargs=self.actor_kwargs,
             frozen_obs_dims=self.frozen_obs_dims,
+            plan_with_actor=self.plan_with_actor,
         )
         return data
 
@@ -239,12 +247,15 @@ class MPCPolicy(BasePolicy):
         if deterministic:
             generator = th.Generator(device=self.device).manual_seed(DETERMINISTIC_SEED)
         start = time.perf_counter()
+        obs_t = th.as_tensor(obs, dtype=th.float32, device=self.device)
+        proposals = self.actor_plan(obs_t, members_t)[:, None] if self.plan_with_actor and self.actor is not None else None
         result = self.planner.plan(
-            th.as_tensor(obs, dtype=th.float32, device=self.device),
+            obs_t,
             th.as_tensor(mean, device=self.device),
             th.as_tensor(elites, device=self.device),
             members_t,
             generator,
+            proposals,
         )
         action = th.maximum(th.minimum(result.solution[:, 0], self.action_high), self.action_low).cpu().numpy()
         next_state = (
@@ -257,12 +268,13 @@ class MPCPolicy(BasePolicy):
         return action, next_state
 
     @th.inference_mode()
-    def actor_plan(self, obs: th.Tensor, members: th.Tensor) -> th.Tensor:
+    def actor_plan(self, obs: th.Tensor, members: th.Tensor | None) -> th.Tensor:
         """The actor's own action sequence from each state, ``(N, H, A)``: its deterministic action, then the mean
-        next state of member ``members[i]``, for the planner's horizon (a warm start for labelling plans).
+        next state of member ``members[i]``, for the planner's horizon (a warm start for labelling plans, a
+        candidate for ``plan_with_actor``).
 
         :param obs: ``(N, obs_dim)`` raw observations
-        :param members: ``(N,)`` member whose mean dynamics each row follows
+        :param members: ``(N,)`` member whose mean dynamics each row follows; ``None``: the members' average
         """
         assert self.actor is not None
         rows = th.arange(len(obs), device=obs.device)
@@ -272,7 +284,8 @@ class MPCPolicy(BasePolicy):
             action = self.actor(state, deterministic=True)
             sequence.append(action)
             mean, _ = self.ensemble.predict(state, action)
-            next_state = state + mean[members, rows, : self.obs_dim]
+            step = mean.mean(dim=0) if members is None else mean[members, rows]
+            next_state = state + step[:, : self.obs_dim]
             if self.frozen_obs_dims is not None:
                 next_state[:, self.frozen_obs_dims] = state[:, self.frozen_obs_dims]
             state = next_state

@@ -134,6 +134,9 @@ class PSMPC(BaseAlgorithm):
     :param label_warm_start: where the planner's labelling plans start: ``"none"`` (the middle of the bounds: a
         cold plan, weaker than the warm-started plans the planner acts with) or ``"actor"`` (the actor's own action
         sequence rolled through the labelling member's mean dynamics; the same CEM cost per label)
+    :param plan_with_actor: every plan also scores the actor's own action sequence as one more candidate of each
+        CEM iteration (TD-MPC2's policy prior), so the planner keeps what the actor does when the model rates it
+        higher than anything the search found; needs ``distill=True``
     :param policy_kwargs: extra arguments of the policy (``net_arch``, ``activation``, ``optimizer_kwargs``,
         ``actor_net_arch``, ...)
     :param stats_window_size: episodes averaged for the rollout logs
@@ -191,6 +194,7 @@ class PSMPC(BaseAlgorithm):
         label_max_age: int | None = None,
         label_from: str = "buffer",
         label_warm_start: str = "none",
+        plan_with_actor: bool = False,
         policy_kwargs: dict[str, Any] | None = None,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
@@ -275,6 +279,9 @@ class PSMPC(BaseAlgorithm):
         if label_warm_start not in LABEL_WARM_STARTS:
             raise ValueError(f"label_warm_start must be one of {LABEL_WARM_STARTS}, got {label_warm_start!r}")
         self.label_warm_start = label_warm_start
+        if plan_with_actor and not distill:
+            raise ValueError("plan_with_actor=True plans with the distilled actor: it needs distill=True")
+        self.plan_with_actor = plan_with_actor
         self._act_with = "planner"
         # The actor's data set D' with labels, in chunks tagged by the actor fit they were made before.
         self._distill_chunks: list[LabelChunk] = []
@@ -364,6 +371,7 @@ class PSMPC(BaseAlgorithm):
             policy_kwargs["frozen_obs_dims"] = list(range(goal.start, goal.stop))
         if self.distill:
             policy_kwargs["actor_kwargs"] = dict(learning_rate=self.actor_learning_rate, net_arch=actor_net_arch)
+            policy_kwargs["plan_with_actor"] = self.plan_with_actor
         policy_kwargs.update(user_kwargs)
         n_envs = self.n_envs
         self._actor_episodes_left = np.zeros(n_envs, dtype=np.int64)

@@ -220,6 +220,46 @@ def test_actor_plan_follows_the_actor_through_each_member(distilled) -> None:
     assert not th.allclose(sequence[:, 1], other)  # the members' dynamics differ, and each row follows its own
 
 
+def test_actor_plan_without_members_follows_their_average(distilled) -> None:
+    policy = distilled.policy
+    obs = th.as_tensor(np.random.default_rng(7).uniform(-1, 1, size=(3, 3)).astype(np.float32))
+    sequence = policy.actor_plan(obs, None)
+    with th.no_grad():
+        first = policy.actor(obs, deterministic=True)
+        mean, _ = policy.ensemble.predict(obs, first)
+        second = policy.actor(obs + mean.mean(dim=0)[:, :3], deterministic=True)
+    th.testing.assert_close(sequence[:, 1], second)
+
+
+def test_plan_with_actor_adds_the_actors_plan_to_every_plan(distilled, monkeypatch) -> None:
+    """With a one-candidate search, a reward that pays for acting as the actor makes the plan the actor's."""
+    policy = distilled.policy
+    obs = np.random.default_rng(8).uniform(-1, 1, size=(2, 3)).astype(np.float32)
+    optimizer = policy.planner.optimizer
+    for name, value in (("population_size", 1), ("num_elites", 1), ("iterations", 1)):
+        monkeypatch.setattr(optimizer, name, value)
+    actor = policy.actor
+    monkeypatch.setattr(
+        policy.planner.evaluator, "reward_fn", lambda o, a, n: -((a - actor(o, deterministic=True)) ** 2).sum(-1)
+    )
+    expected = actor(th.as_tensor(obs), deterministic=True).detach().numpy()
+    without, _ = policy.plan(obs, deterministic=True)
+    assert np.abs(without - expected).max() > 1e-2
+    monkeypatch.setattr(policy, "plan_with_actor", True)
+    with_actor, _ = policy.plan(obs, deterministic=True)
+    np.testing.assert_allclose(with_actor, expected, atol=1e-5)
+
+
+def test_plan_with_actor_needs_an_actor_and_survives_save_and_load(tiny_kwargs, tmp_path) -> None:
+    with pytest.raises(ValueError, match="distill=True"):
+        PSMPC("MlpPolicy", "Pendulum-v1", plan_with_actor=True, **tiny_kwargs)
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=1, distill=True, plan_with_actor=True, **tiny_kwargs)
+    assert model.policy.plan_with_actor
+    model.save(tmp_path / "m.zip")
+    loaded = PSMPC.load(tmp_path / "m.zip")
+    assert loaded.plan_with_actor and loaded.policy.plan_with_actor
+
+
 def test_label_warm_start_actor_starts_each_labelling_plan_from_the_actor(distilled, monkeypatch) -> None:
     policy = distilled.policy
     states = np.random.default_rng(6).uniform(-1, 1, size=(5, 3)).astype(np.float32)

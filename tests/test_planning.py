@@ -43,6 +43,25 @@ def test_optimizer_finds_quadratic_optimum(optimizer, tol: float) -> None:
     assert bool((result.solution >= LOW).all() and (result.solution <= HIGH).all())
 
 
+@pytest.mark.parametrize(
+    "optimizer",
+    [
+        CEMOptimizer(population_size=8, num_elites=1, iterations=2),
+        ICEMOptimizer(8, 1, 2, beta=0.0),
+        RandomShootingOptimizer(8),
+    ],
+)
+def test_a_proposal_competes_with_the_samples(optimizer) -> None:
+    """A fixed proposal that is the optimum wins the elites of a search far too small to find it alone."""
+    target = th.tensor([[0.3, -0.6], [0.5, 0.0], [-0.2, 0.9]])
+    objective, init = quadratic_objective(target), th.zeros(2, 3, 2)
+    alone = optimizer.optimize(objective, init, LOW, HIGH, generator=th.Generator().manual_seed(1))
+    assert float((alone.solution - target).abs().max()) > 0.2  # 8 candidates do not find it
+    proposals = th.stack([target, target + 2.0])[None].expand(2, -1, -1, -1)  # the second leaves the bounds: clipped
+    helped = optimizer.optimize(objective, init, LOW, HIGH, generator=th.Generator().manual_seed(1), proposals=proposals)
+    th.testing.assert_close(helped.solution, target.expand(2, -1, -1))
+
+
 def test_cem_respects_bounds_when_optimum_is_outside() -> None:
     target = th.full((4, 2), 3.0)
     g = th.Generator().manual_seed(0)
