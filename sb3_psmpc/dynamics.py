@@ -28,6 +28,7 @@ __all__ = ["ProbabilisticEnsemble", "FitReport", "PlanningWeights"]
 #: The fit's loss (Eq. 5 or Eq. 2) and its holdout score for early stopping, as named by ``fit`` and ``PSMPC``.
 LOSS_TYPES = ("nll", "mse")
 HOLDOUT_SELECTIONS = ("mse", "nll")
+MIN_FIT_TRANSITIONS = 2  # a fit needs a spread to normalise by
 
 _ACTIVATIONS: dict[str, Callable[[th.Tensor], th.Tensor]] = {"silu": F.silu, "relu": F.relu, "tanh": th.tanh, "elu": F.elu}
 # In place, for the rollout buffers: no new hidden-sized tensor per layer and step.
@@ -350,8 +351,8 @@ class ProbabilisticEnsemble(nn.Module):
         rng = rng if rng is not None else np.random.default_rng()
         device = self.input_mean.device
         n = len(obs)
-        if n < 2:
-            raise ValueError(f"fit() needs at least 2 transitions, got {n}")
+        if n < MIN_FIT_TRANSITIONS:
+            raise ValueError(f"fit() needs at least {MIN_FIT_TRANSITIONS} transitions, got {n}")
         targets_np = next_obs - obs
         if self.learn_reward:
             assert rewards is not None

@@ -234,9 +234,28 @@ class MPCPolicy(BasePolicy):
             raise ValueError(f"Observation of env(s) {bad} holds NaN or inf: {obs[bad]}")
         if state is None:
             state = self.initial_state(n_envs)
+        if len(state[0]) != n_envs:
+            raise ValueError(f"The plan state is for {len(state[0])} envs but {n_envs} observations were given")
+        if deterministic and n_envs > 1:
+            # One seeded generator draws the noise of a whole batch, so a row's plan would depend on its place
+            # and on the other rows: plan each row as if alone, so its action is a function of its own
+            # observation and state (the same as a one-observation predict).
+            starts = None if episode_start is None else np.asarray(episode_start, dtype=bool).reshape(-1)
+            mean, members, elites = state
+            rows = [
+                self.plan(
+                    obs[i : i + 1],
+                    (mean[i : i + 1], members[i : i + 1], elites[i : i + 1]),
+                    None if starts is None else starts[i : i + 1],
+                    True,
+                    thompson,
+                )
+                for i in range(n_envs)
+            ]
+            means, member_rows, elite_rows = zip(*(row_state for _, row_state in rows))
+            actions = np.concatenate([action for action, _ in rows])
+            return actions, (np.concatenate(means), np.concatenate(member_rows), np.concatenate(elite_rows))
         mean, members, elites = self._reset_where(state, episode_start)
-        if mean.shape[0] != n_envs:
-            raise ValueError(f"The plan state is for {mean.shape[0]} envs but {n_envs} observations were given")
         members_t = None
         if thompson:
             unset = members < 0
@@ -349,8 +368,13 @@ class MPCPolicy(BasePolicy):
         if isinstance(observation, dict):
             raise ValueError("MPCPolicy takes flat Box observations; wrap Dict observation envs in FlattenObservation")
         obs = np.asarray(observation, dtype=np.float32)
-        assert self.observation_space.shape is not None
-        vectorized = obs.ndim == len(self.observation_space.shape) + 1
+        obs_shape = self.observation_space.shape
+        assert obs_shape is not None
+        if obs.shape != obs_shape and obs.shape[1:] != obs_shape:
+            raise ValueError(
+                f"Unexpected observation shape {obs.shape}: expected {obs_shape} (one observation) or (n_env, *{obs_shape})"
+            )
+        vectorized = obs.shape != obs_shape
         obs = obs.reshape(-1, self.obs_dim)
         action, next_state = self.plan(obs, state, episode_start, deterministic)  # type: ignore[arg-type]
         if not vectorized:
@@ -485,8 +509,11 @@ class ActorPolicy(BasePolicy):
         """The deterministic MLP as NumPy arrays, with the observation normaliser folded into the first layer and
         the action rescaling into the output (both exact up to float rounding); rebuilt when a weight changes."""
         tensors = getattr(self, "_numpy_tensors", None)
-        versions: tuple[int, ...] | None = getattr(self, "_numpy_cache_versions", None)
-        if tensors is None or versions != tuple(t._version for t in tensors):
+        versions: tuple[tuple[int, int], ...] | None = getattr(self, "_numpy_cache_versions", None)
+        # Keyed on each tensor's version counter (bumped by optimizer steps, copy_, load_state_dict) and storage
+        # (swapped by ``.data =`` assignment, vector_to_parameters). In-place edits through ``.data`` bump no
+        # counter and are not seen: edit weights under th.no_grad() instead.
+        if tensors is None or versions != tuple((t._version, t.data_ptr()) for t in tensors):
             linears = [m for m in self.body if isinstance(m, th.nn.Linear)] + [self.head]
             weights = []
             for linear in linears:
@@ -504,7 +531,7 @@ class ActorPolicy(BasePolicy):
                 (low + half_range).astype(np.float32),
             ]
             self._numpy_tensors = [*self.parameters(), *self.buffers()]
-            self._numpy_cache_versions = tuple(t._version for t in self._numpy_tensors)
+            self._numpy_cache_versions = tuple((t._version, t.data_ptr()) for t in self._numpy_tensors)
         return self._numpy_cache
 
     def _numpy_action(self, observation: np.ndarray) -> np.ndarray:

@@ -28,8 +28,8 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 from stable_baselines3.common.utils import safe_mean
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_psmpc.buffers import TransitionBuffer
-from sb3_psmpc.dynamics import HOLDOUT_SELECTIONS, LOSS_TYPES
+from sb3_psmpc.buffers import TransitionBuffer, Transitions
+from sb3_psmpc.dynamics import HOLDOUT_SELECTIONS, LOSS_TYPES, MIN_FIT_TRANSITIONS
 from sb3_psmpc.policies import LABEL_WARM_STARTS, ActorPolicy, MPCPolicy, PlanState
 from sb3_psmpc.rewards import GoalEnvReward, get_reward_spec, goal_layout, is_goal_space, resolve_reward_fn
 
@@ -100,7 +100,7 @@ class PSMPC(BaseAlgorithm):
     :param standardize_targets: train the model on per-dim standardised deltas (needed where delta scales differ
         by orders of magnitude, e.g. HalfCheetah-v5); ``False`` trains on raw deltas (the InvertedPendulum-v5 YAML:
         docs/benchmarks.md)
-    :param buffer_size: transitions kept (per env)
+    :param buffer_size: transitions kept in all (SB3 splits them evenly over the envs)
     :param reward_fn: batched torch ``(obs, action, next_obs) -> (N,)``, or the name of one in
         ``sb3_psmpc.rewards.PLANNING_REWARDS``; defaults to the known reward of the env id
     :param termination_fn: batched torch ``(obs, action, next_obs) -> (N,) bool``; defaults to the env id's
@@ -230,6 +230,12 @@ class PSMPC(BaseAlgorithm):
             support_multi_env=True,
             seed=seed,
         )
+        if isinstance(train_freq, bool) or not isinstance(train_freq, (int, np.integer)) or train_freq < 1:
+            raise ValueError(f"train_freq counts episodes between refits and must be an int >= 1, got {train_freq!r}")
+        if isinstance(learning_starts, bool) or not isinstance(learning_starts, (int, np.integer)) or learning_starts < 0:
+            raise ValueError(
+                f"learning_starts must be an int >= 0 (random env steps before planning), got {learning_starts!r}"
+            )
         if exploration not in EXPLORATIONS:
             raise ValueError(f"exploration must be one of {EXPLORATIONS}, got {exploration!r}")
         if model_loss not in LOSS_TYPES:
@@ -394,6 +400,8 @@ class PSMPC(BaseAlgorithm):
         and every refit of the model is followed by one of the actor. ``log_interval`` counts episodes; a
         callback whose ``on_step`` returns False stops training.
         """
+        if self.env is None:  # SB3's _setup_learn would only assert
+            raise ValueError("You must set the environment before calling learn(): PSMPC.load(path, env=...) or set_env(env)")
         total_timesteps, callback = self._setup_learn(
             total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
         )
@@ -406,7 +414,7 @@ class PSMPC(BaseAlgorithm):
         self._check_finite(self._current_obs(), "the env reset")
         callback.on_rollout_start()
         while self.num_timesteps < total_timesteps:
-            if self.num_timesteps < self.learning_starts:
+            if self.num_timesteps < self.learning_starts or not self._can_fit():
                 actions = np.stack([self.action_space.sample() for _ in range(self.env.num_envs)])  # line 1: random
             else:
                 if self._refit_due():
@@ -417,13 +425,17 @@ class PSMPC(BaseAlgorithm):
             if not self._step_env(actions, callback, log_interval):  # lines 7 and 11: act, augment D'
                 break
         callback.on_rollout_end()
-        if self.num_timesteps >= max(total_timesteps, self.learning_starts) and self._refit_due():
+        if self.num_timesteps >= max(total_timesteps, self.learning_starts) and self._can_fit() and self._refit_due():
             # The budget ended with an iteration: fit on its data now, not at the next learn(), so the model
             # returned (and saved, and evaluated) has learned from every episode it collected.
             self._fit_iteration()
             self.logger.dump(step=self.num_timesteps)  # this fit's losses, as the episodes' dumps carry the others
         callback.on_training_end()
         return self
+
+    def _can_fit(self) -> bool:
+        # A fitted model plans; an unfitted one needs a few transitions first, whatever learning_starts says.
+        return bool(self.policy.ensemble.fitted) or self.replay_buffer.num_transitions() >= MIN_FIT_TRANSITIONS
 
     def _refit_due(self) -> bool:
         return not bool(self.policy.ensemble.fitted) or self._episodes_since_fit >= self._episodes_per_iteration
@@ -528,6 +540,8 @@ class PSMPC(BaseAlgorithm):
     def train(self) -> None:
         """Refit the ensemble on every stored transition and log the fit."""
         data = self.replay_buffer.all_transitions()
+        if self._n_updates == 0:
+            self._check_known_reward(data)
         self.policy.set_training_mode(True)
         report = self.policy.ensemble.fit(
             data.obs,
@@ -558,6 +572,36 @@ class PSMPC(BaseAlgorithm):
         self.logger.record("train/fit_time", report.seconds)
         self.logger.record("train/n_transitions", report.n_train + report.n_holdout)
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+
+    def _check_known_reward(self, data: Transitions) -> None:
+        """Warn when the reward looked up by env id does not give the rewards the env returned.
+
+        The lookup sees the unwrapped env's id, so a wrapper that changes rewards, observations or actions
+        (``TransformReward``, ``NormalizeObservation``, ``RescaleAction``, ...) would have the planner optimise
+        another reward without a word. Exact rewards must match to float rounding; the approximate locomotion
+        rewards (``rewards.py``) only to within half the rewards' spread, with a correlation of 0.9.
+        """
+        spec = get_reward_spec(self.env_id)
+        if spec is None or self.reward_fn is not None or self.policy.learn_reward:
+            return
+        with th.no_grad():
+            predicted = spec.reward_fn(*(th.as_tensor(x) for x in (data.obs, data.actions, data.next_obs))).numpy()
+        error = np.abs(predicted - data.rewards)
+        if spec.note == "exact":
+            bad, size = error.max() > 1e-4 * (1.0 + np.abs(data.rewards).max()), f"max |difference| {error.max():.4g}"
+        else:  # tests/test_rewards.py: mean error up to ~0.3 of the rewards' std, correlation >= 0.95
+            spread = float(data.rewards.std())
+            corr = float(np.corrcoef(predicted, data.rewards)[0, 1]) if spread > 0 and predicted.std() > 0 else 1.0
+            bad = error.mean() > 0.5 * spread + 1e-6 or corr < 0.9
+            size = f"mean |difference| {error.mean():.4g} against a reward std of {spread:.4g}, correlation {corr:.3f}"
+        if bad:
+            warnings.warn(
+                f"The reward function PSMPC uses for {self.env_id!r} (looked up by env id) does not reproduce the rewards "
+                f"the env returned on the first {len(error)} transitions ({size}): the env is probably wrapped "
+                "(reward, observation or action wrappers change what the planner must optimise). Pass reward_fn= "
+                "for the wrapped env, or learn_reward=True.",
+                stacklevel=2,
+            )
 
     def train_actor(self) -> None:
         """Label states of D' with the planner and fit the actor by maximum likelihood (Eq. 7).
@@ -686,7 +730,9 @@ class PSMPC(BaseAlgorithm):
         """Pickle the transition buffer (used by ``CheckpointCallback(save_replay_buffer=True)``)."""
         save_to_pkl(path, self.replay_buffer, self.verbose)
 
-    def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
+    def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
+        """SB3's ``load_replay_buffer``; ``truncate_last_traj`` is taken for its signature and has nothing to do
+        here (it only concerns HER's episode buffer: this one stores whole transitions)."""
         buffer = load_from_pkl(path, self.verbose)
         if not isinstance(buffer, TransitionBuffer):
             raise ValueError(f"{path} does not hold a TransitionBuffer (got {type(buffer).__name__})")
@@ -742,3 +788,25 @@ class MPC(PSMPC):
             raise ValueError("MPC plans without posterior sampling; use PSMPC for exploration='thompson'")
         kwargs["exploration"] = "none"
         super().__init__(policy, env, **kwargs)
+
+    def learn(  # type: ignore[override]
+        self,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 1,
+        tb_log_name: str = "MPC",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> MPC:
+        return super().learn(total_timesteps, callback, log_interval, tb_log_name, reset_num_timesteps, progress_bar)
+
+    @classmethod
+    def load(cls, path: str | pathlib.Path | io.BufferedIOBase, *args: Any, **kwargs: Any) -> MPC:  # type: ignore[override]
+        """:meth:`PSMPC.load`, refusing a file saved with posterior sampling (load that with ``PSMPC.load``)."""
+        model = super().load(path, *args, **kwargs)
+        if model.exploration != "none":
+            raise ValueError(
+                f"{path!r} holds a model saved with exploration={model.exploration!r} (PSMPC); load it with PSMPC.load, "
+                "or set exploration='none' on the loaded PSMPC to plan without posterior sampling"
+            )
+        return model

@@ -83,6 +83,25 @@ def saved_model(tiny_kwargs, tmp_path):
     return path
 
 
+def test_wrong_observation_shape_in_predict(tiny_kwargs) -> None:
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, **tiny_kwargs)
+    for bad in (np.zeros(6, np.float32), np.zeros((3, 1), np.float32), np.zeros((2, 4), np.float32)):
+        with pytest.raises(ValueError, match="Unexpected observation shape"):
+            model.predict(bad, deterministic=True)
+
+
+def test_train_freq_and_learning_starts_are_checked() -> None:
+    with pytest.raises(ValueError, match="train_freq"):
+        PSMPC("MlpPolicy", "Pendulum-v1", train_freq=(1, "episode"))
+    with pytest.raises(ValueError, match="learning_starts"):
+        PSMPC("MlpPolicy", "Pendulum-v1", learning_starts=-1)
+
+
+def test_learn_without_an_env_says_so(saved_model) -> None:
+    with pytest.raises(ValueError, match="set the environment"):
+        PSMPC.load(saved_model).learn(10)
+
+
 def test_truncated_save_file(saved_model) -> None:
     data = saved_model.read_bytes()
     saved_model.write_bytes(data[: len(data) // 2])

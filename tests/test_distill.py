@@ -69,6 +69,13 @@ def test_actor_numpy_predict_matches_torch_and_follows_training(activation: str)
     after, _ = actor.predict(states, deterministic=True)
     assert np.abs(after - before).max() > 1e-3
     np.testing.assert_allclose(after, torch_actions(states), atol=1e-5)
+    # Weights swapped in from a vector (new storage, no version bump) and edited in place under no_grad.
+    vector = th.nn.utils.parameters_to_vector(actor.parameters())
+    th.nn.utils.vector_to_parameters(vector + 0.3, actor.parameters())
+    np.testing.assert_allclose(actor.predict(states, deterministic=True)[0], torch_actions(states), atol=1e-5)
+    with th.no_grad():
+        actor.head.bias.add_(0.5)
+    np.testing.assert_allclose(actor.predict(states, deterministic=True)[0], torch_actions(states), atol=1e-5)
     with pytest.raises(ValueError, match="observation"):
         actor.predict(np.zeros(4, np.float32), deterministic=True)  # wrong shape: SB3's own check still applies
 

@@ -88,7 +88,7 @@ def test_learn_mujoco_env_and_sb3_tools(tiny_kwargs, tmp_path) -> None:
     assert any(f.endswith("_steps.zip") for f in saved) and any("replay_buffer" in f for f in saved)
     buffer_file = next(f for f in saved if "replay_buffer" in f)
     fresh = MPC("MlpPolicy", env, seed=0, **tiny_kwargs)
-    fresh.load_replay_buffer(str(tmp_path / "ckpt" / buffer_file))
+    fresh.load_replay_buffer(str(tmp_path / "ckpt" / buffer_file), truncate_last_traj=True)  # SB3's signature
     # SB3's order (as SAC): callbacks run before the step's transition is stored.
     assert fresh.replay_buffer.num_transitions() in (149, 299)
 
@@ -156,6 +156,52 @@ def test_predict_state_warm_start_and_determinism(tiny_kwargs) -> None:
     np.testing.assert_array_equal(a4, a1)  # episode start resets the warm start
     batch, state = model.predict(np.stack([obs, obs]), deterministic=True)
     assert batch.shape == (2, 1) and state[0].shape[0] == 2
+    # Each row of a deterministic batch is planned as if alone: its action depends on its own observation only.
+    other = np.array([0.0, 1.0, -2.0], dtype=np.float32)
+    np.testing.assert_array_equal(batch, np.stack([a1, a1]))
+    mixed, mixed_state = model.predict(np.stack([other, obs]), deterministic=True)
+    np.testing.assert_array_equal(mixed[1], a1)
+    np.testing.assert_array_equal(mixed[0], model.predict(other, deterministic=True)[0])
+    # ... and so is each row's warm-started next call.
+    stepped, _ = model.predict(
+        np.stack([other, obs]), state=mixed_state, episode_start=np.array([False, False]), deterministic=True
+    )
+    np.testing.assert_array_equal(stepped[1], a3)
+
+
+def test_mpc_is_mpc_through_save_load_and_logs(tiny_kwargs, tmp_path) -> None:
+    from sb3_psmpc import MPC
+
+    psmpc = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, **tiny_kwargs)
+    psmpc.save(tmp_path / "psmpc.zip")
+    with pytest.raises(ValueError, match="PSMPC.load"):
+        MPC.load(tmp_path / "psmpc.zip")
+    mpc = MPC("MlpPolicy", "Pendulum-v1", seed=0, tensorboard_log=str(tmp_path / "tb"), **tiny_kwargs)
+    mpc.learn(60)
+    assert [p.name for p in (tmp_path / "tb").iterdir()] == ["MPC_1"]
+    mpc.save(tmp_path / "mpc.zip")
+    assert MPC.load(tmp_path / "mpc.zip").exploration == "none"
+
+
+@pytest.mark.parametrize("learning_starts", [0, 1])
+def test_learning_starts_below_a_fit_acts_randomly_until_it_can_fit(tiny_kwargs, learning_starts: int) -> None:
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, **{**tiny_kwargs, "learning_starts": learning_starts})
+    model.learn(30)
+    assert bool(model.policy.ensemble.fitted) and model.num_timesteps == 30
+
+
+def test_wrapped_env_reward_mismatch_warns(tiny_kwargs) -> None:
+    import warnings
+
+    from gymnasium.wrappers import TransformReward
+
+    scaled = TransformReward(gym.make("Pendulum-v1"), lambda r: 0.1 * r)
+    with pytest.warns(UserWarning, match="does not reproduce the rewards"):
+        PSMPC("MlpPolicy", scaled, seed=0, **tiny_kwargs).learn(60)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", message=".*does not reproduce the rewards.*")
+        PSMPC("MlpPolicy", "Pendulum-v1", seed=0, **tiny_kwargs).learn(60)
+        PSMPC("MlpPolicy", "HalfCheetah-v5", seed=0, **tiny_kwargs).learn(60)  # approximate, within its tolerance
 
 
 def test_save_load_roundtrip_identical_actions_and_continue(tiny_kwargs, tmp_path) -> None:
