@@ -285,9 +285,7 @@ class PSMPC(BaseAlgorithm):
         if label_warm_start not in LABEL_WARM_STARTS:
             raise ValueError(f"label_warm_start must be one of {LABEL_WARM_STARTS}, got {label_warm_start!r}")
         self.label_warm_start = label_warm_start
-        if plan_with_actor and not distill:
-            raise ValueError("plan_with_actor=True plans with the distilled actor: it needs distill=True")
-        self.plan_with_actor = plan_with_actor
+        self.plan_with_actor = plan_with_actor  # MPCPolicy checks that there is an actor to plan with
         self._act_with = "planner"
         # The actor's data set D' with labels, in chunks tagged by the actor fit they were made before.
         self._distill_chunks: list[LabelChunk] = []
@@ -377,7 +375,7 @@ class PSMPC(BaseAlgorithm):
             policy_kwargs["frozen_obs_dims"] = list(range(goal.start, goal.stop))
         if self.distill:
             policy_kwargs["actor_kwargs"] = dict(learning_rate=self.actor_learning_rate, net_arch=actor_net_arch)
-            policy_kwargs["plan_with_actor"] = self.plan_with_actor
+        policy_kwargs["plan_with_actor"] = self.plan_with_actor
         policy_kwargs.update(user_kwargs)
         n_envs = self.n_envs
         self._actor_episodes_left = np.zeros(n_envs, dtype=np.int64)
