@@ -215,19 +215,20 @@ class PeakMemory:
 
 # ------------------------------------------------------------------------------------------- roofline
 def _record_model_calls(ens: ProbabilisticEnsemble, fn: Callable[[], object]) -> list[tuple[int, ...]]:
-    """Input shapes of every ``rollout_step`` the planner makes during ``fn()`` (instance attribute patch)."""
+    """Input shapes of every model call (``rollout_mean_std``) the planner makes during ``fn()`` (instance
+    attribute patch)."""
     shapes: list[tuple[int, ...]] = []
-    original = ens.rollout_step
+    original = ens.rollout_mean_std
 
     def recording(pw: PlanningWeights, raw_inputs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         shapes.append(tuple(raw_inputs.shape))
         return original(pw, raw_inputs)
 
-    ens.rollout_step = recording  # type: ignore[method-assign]
+    ens.rollout_mean_std = recording  # type: ignore[method-assign]
     try:
         fn()
     finally:
-        del ens.rollout_step
+        del ens.rollout_mean_std
     return shapes
 
 

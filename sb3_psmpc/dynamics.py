@@ -70,9 +70,17 @@ class PlanningWeights:
     max_logvar: th.Tensor
     activation: str
     dtype: th.dtype
-    #: Hidden-layer output buffers of :meth:`ProbabilisticEnsemble.rollout_step`, keyed by input shape: a rollout
-    #: makes one call per horizon step on the same shape, so allocating (and page-faulting) them once is enough.
+    #: Output buffers of the rollout model calls (hidden layers; the planner's head and std), keyed by name and
+    #: input shape: a rollout makes one call per horizon step on the same shape, so allocating (and
+    #: page-faulting) them once is enough.
     workspace: dict[tuple[object, ...], list[th.Tensor]] = field(default_factory=dict, repr=False)
+    #: ``exp`` of the two soft bounds, for :meth:`ProbabilisticEnsemble.rollout_mean_std`'s closed form.
+    min_var: th.Tensor = field(init=False, repr=False)
+    max_var: th.Tensor = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self.min_var = self.min_logvar.exp()
+        self.max_var = self.max_logvar.exp()
 
 
 class ProbabilisticEnsemble(nn.Module):
@@ -233,23 +241,16 @@ class ProbabilisticEnsemble(nn.Module):
                 dtype=dtype,
             )
 
-    def rollout_step(self, pw: PlanningWeights, raw_inputs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        """One model call on raw ``(obs, action)`` rows grouped ``(G, R, in)`` with prepared weights.
-
-        Hidden layers write into buffers kept in ``pw.workspace`` and are activated in place; the returned mean
-        and log-variance are fresh tensors, so callers may keep them across calls.
-        """
+    def _prepared_forward(self, pw: PlanningWeights, raw_inputs: th.Tensor, head_out: th.Tensor | None) -> th.Tensor:
+        """The MLP on raw ``(G, R, in)`` rows with prepared weights: hidden layers into ``pw.workspace`` buffers,
+        activated in place; the head into ``head_out`` (a fresh tensor when ``None``)."""
         act = _ACTIVATIONS_INPLACE[pw.activation]
         hidden = raw_inputs.to(pw.dtype)
         groups, rows = hidden.shape[0], hidden.shape[1]
         n_layers = len(pw.weights)
-        key = (groups, rows, th.is_inference_mode_enabled())
-        buffers = pw.workspace.get(key)
-        if buffers is None:
-            buffers = [hidden.new_empty(groups, rows, w.shape[-1]) for w in pw.weights[:-1]]
-            pw.workspace[key] = buffers
+        buffers = self._workspace(pw, "hidden", groups, rows, [w.shape[-1] for w in pw.weights[:-1]], pw.dtype)
         for i, (weight, bias) in enumerate(zip(pw.weights, pw.biases)):
-            out = buffers[i] if i < n_layers - 1 else None
+            out = buffers[i] if i < n_layers - 1 else head_out
             if groups == 1:
                 # One group (Thompson sampling with one env): a plain matrix product, no batch dimension.
                 if out is None:
@@ -263,8 +264,49 @@ class ProbabilisticEnsemble(nn.Module):
                 hidden = th.baddbmm(bias, hidden, weight, out=out)
             if i < n_layers - 1:
                 hidden = act(hidden)
-        mean, raw_logvar = hidden.float().split(self.out_dim, dim=-1)
+        return hidden
+
+    @staticmethod
+    def _workspace(
+        pw: PlanningWeights, name: str, groups: int, rows: int, widths: list[int], dtype: th.dtype
+    ) -> list[th.Tensor]:
+        """Buffers ``(groups, rows, width)`` kept in ``pw.workspace``: a rollout makes one call per horizon step
+        on the same shape, so they are allocated (and page-faulted) once."""
+        key = (name, groups, rows, th.is_inference_mode_enabled())
+        buffers = pw.workspace.get(key)
+        if buffers is None:
+            buffers = [th.empty(groups, rows, w, dtype=dtype, device=pw.weights[0].device) for w in widths]
+            pw.workspace[key] = buffers
+        return buffers
+
+    def rollout_step(self, pw: PlanningWeights, raw_inputs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """One model call on raw ``(obs, action)`` rows grouped ``(G, R, in)`` with prepared weights.
+
+        :return: mean and bounded log-variance ``(G, R, out)``, fresh tensors that callers may keep
+        """
+        mean, raw_logvar = self._prepared_forward(pw, raw_inputs, None).float().split(self.out_dim, dim=-1)
         return mean, self._bound_logvar(raw_logvar, pw.max_logvar, pw.min_logvar)
+
+    def rollout_mean_std(self, pw: PlanningWeights, raw_inputs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """The planner's model call: like :meth:`rollout_step`, but the standard deviation instead of the
+        log-variance, and both results are views of buffers that the next call on the same shape overwrites.
+
+        The soft bounds have a closed form in variance: with ``lv1 = max - softplus(max - x)`` and
+        ``lv = min + softplus(lv1 - min)``, ``exp(lv1) = e^max sigmoid(x - max)`` and
+        ``exp(lv) = e^min + exp(lv1)``, so ``std = sqrt(e^min + e^max sigmoid(x - max))``: one sigmoid and a
+        square root per element instead of two softplus and an exp, on every row of every horizon step.
+        """
+        groups, rows = raw_inputs.shape[0], raw_inputs.shape[1]
+        (head,) = self._workspace(pw, "head", groups, rows, [2 * self.out_dim], pw.dtype)
+        head = self._prepared_forward(pw, raw_inputs, head)
+        if pw.dtype != th.float32:
+            (head32,) = self._workspace(pw, "head32", groups, rows, [2 * self.out_dim], th.float32)
+            head = head32.copy_(head)
+        mean, raw_logvar = head.split(self.out_dim, dim=-1)
+        (std,) = self._workspace(pw, "std", groups, rows, [self.out_dim], th.float32)
+        th.sub(raw_logvar, pw.max_logvar, out=std)
+        std.sigmoid_().mul_(pw.max_var).add_(pw.min_var).sqrt_()
+        return mean, std
 
     # ------------------------------------------------------------------ training
     def fit_normalizer(self, obs: np.ndarray, actions: np.ndarray) -> None:

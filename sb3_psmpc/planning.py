@@ -34,6 +34,7 @@ __all__ = [
     "PlanResult",
     "make_optimizer",
     "auto_planning_dtype",
+    "cpu_has_native_bf16",
 ]
 
 RewardFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
@@ -46,18 +47,26 @@ PROPAGATIONS = ("ts1", "tsinf", "expectation", "fixed")
 OPTIMIZERS = ("cem", "icem", "random")
 
 
+def cpu_has_native_bf16() -> bool:
+    """Whether this CPU multiplies bf16 natively: AMX tiles (Intel Sapphire Rapids on) or AVX512-BF16 dot
+    products (AMD Zen 4, Intel Cooper Lake). Both accumulate bf16 products in fp32; torch's checks are private,
+    so a torch without them counts as no."""
+    checks = [getattr(th.cpu, name, None) for name in ("_is_amx_tile_supported", "_is_avx512_bf16_supported")]
+    return any(check is not None and check() for check in checks)
+
+
 def auto_planning_dtype(device: th.device) -> th.dtype:
     """The rollout dtype that ``planning_dtype="auto"`` picks on ``device``.
 
-    bfloat16 on a CPU with AMX tiles, where oneDNN runs the planner's matmuls 1.8-2.5x faster than fp32 and, on
-    trained models of five envs, bf16 moved the planned action by far less than the planner's own sampling noise
-    (docs/benchmarks.md, sixth session; InvertedPendulum-v5, the sensitive one, pins fp32 in the YAML); float32
-    everywhere else (a CPU without AMX, or a GPU: neither measured in bf16).
+    bfloat16 on a CPU that multiplies bf16 natively (:func:`cpu_has_native_bf16`): with AMX oneDNN runs the
+    planner's matmuls 1.8-2.5x faster than fp32, with AVX512-BF16 (an AMD EPYC) 1.6-1.9x per plan, and on trained
+    models of five envs bf16 moved the planned action by far less than the planner's own sampling noise
+    (docs/benchmarks.md, sixth and tenth sessions; InvertedPendulum-v5, the sensitive one, pins fp32 in the YAML);
+    float32 everywhere else (a CPU that would emulate bf16, or a GPU: neither measured in bf16).
     """
     if device.type != "cpu":
         return th.float32
-    has_amx = getattr(th.cpu, "_is_amx_tile_supported", None)  # private in torch; absent: assume no AMX
-    return th.bfloat16 if has_amx is not None and has_amx() else th.float32
+    return th.bfloat16 if cpu_has_native_bf16() else th.float32
 
 
 class TrajectoryEvaluator:
@@ -186,16 +195,14 @@ class TrajectoryEvaluator:
                 state.copy_(shuffled)
             obs_in.copy_(state)
             if mode == "expectation":
-                mean, _ = ens.rollout_step(pw, inputs.expand(n_groups, -1, -1))
+                mean, _ = ens.rollout_mean_std(pw, inputs.expand(n_groups, -1, -1))
                 mean = mean.mean(dim=0, keepdim=True)
                 th.add(state, mean[..., :obs_dim], out=next_state)
             else:
-                mean, logvar = ens.rollout_step(pw, inputs)
+                mean, std = ens.rollout_mean_std(pw, inputs)
                 th.randn(noise.shape, generator=generator, device=device, out=noise)
-                # next = state + mean + exp(logvar / 2) * noise, with the std computed in place on a fresh tensor.
-                std = logvar[..., :obs_dim].mul(0.5).exp_()
-                th.add(state, mean[..., :obs_dim], out=next_state)
-                next_state.addcmul_(std, noise)
+                th.add(state, mean[..., :obs_dim], out=next_state)  # next = state + mean + std * noise
+                next_state.addcmul_(std[..., :obs_dim], noise)
             if self.frozen_dims is not None:
                 next_state[..., self.frozen_dims] = state[..., self.frozen_dims]
             flat_obs, flat_next = state.view(rows, obs_dim), next_state.view(rows, obs_dim)

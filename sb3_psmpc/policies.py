@@ -32,7 +32,7 @@ DETERMINISTIC_SEED = 0
 # Where a labelling plan starts (MPCPolicy.label_states).
 LABEL_WARM_STARTS = ("none", "actor")
 
-#: ``"auto"`` (``None`` for the evaluator): bf16 on a CPU with AMX, else fp32 (see
+#: ``"auto"`` (``None`` for the evaluator): bf16 on a CPU with native bf16 matmuls, else fp32 (see
 #: :func:`~sb3_psmpc.planning.auto_planning_dtype`).
 _DTYPES: dict[str, th.dtype | None] = {"auto": None, "float32": th.float32, "bfloat16": th.bfloat16}
 
@@ -58,8 +58,8 @@ class MPCPolicy(BasePolicy):
     :param optimizer: ``"cem"``, ``"icem"`` or ``"random"``
     :param optimizer_kwargs: extra arguments of the optimizer (e.g. iCEM's ``beta``)
     :param alpha: CEM smoothing of mean and variance
-    :param planning_dtype: ``"auto"`` (bf16 on a CPU with AMX, else fp32), ``"float32"`` or ``"bfloat16"`` for the
-        rollout matmuls
+    :param planning_dtype: ``"auto"`` (bf16 on a CPU with AMX or AVX512-BF16, else fp32), ``"float32"`` or
+        ``"bfloat16"`` for the rollout matmuls
     :param model_learning_rate: Adam rate of the ensemble
     :param weight_decay: L2 weight decay of the ensemble
     :param frozen_obs_dims: observation dims the planner keeps fixed over the horizon (a GoalEnv's desired goal)

@@ -105,8 +105,9 @@ class PSMPC(BaseAlgorithm):
         ``sb3_psmpc.rewards.PLANNING_REWARDS``; defaults to the known reward of the env id
     :param termination_fn: batched torch ``(obs, action, next_obs) -> (N,) bool``; defaults to the env id's
     :param learn_reward: make the ensemble predict the reward; ``None``: only when no reward function is known
-    :param planning_dtype: the planner's matmul dtype: ``"auto"`` (bfloat16 on a CPU with AMX tiles, where it was
-        measured ~2x faster and close to fp32 on trained models; float32 elsewhere), ``"float32"`` or ``"bfloat16"``.
+    :param planning_dtype: the planner's matmul dtype: ``"auto"`` (bfloat16 on a CPU with native bf16 matmuls,
+        AMX or AVX512-BF16, where it was measured 1.6-2.5x faster and close to fp32 on trained models; float32
+        elsewhere), ``"float32"`` or ``"bfloat16"``.
         Sensitive planners may need fp32: InvertedPendulum-v5's YAML pins it (docs/benchmarks.md)
     :param distill: guided policy optimization (Sec. IV-C): also train an :class:`ActorPolicy` on planner labels,
         alternating MPC episodes with actor episodes whose transitions feed the model too

@@ -50,6 +50,27 @@ def test_folded_normalizer_is_exact() -> None:
     th.testing.assert_close(mean1[0], ref_mean[2], rtol=1e-4, atol=1e-5)
 
 
+def test_rollout_mean_std_is_the_bounded_logvar_in_closed_form() -> None:
+    th.manual_seed(0)
+    ens = ProbabilisticEnsemble(3, 2, ensemble_size=3, hidden_sizes=(16,), learn_reward=True)
+    with th.no_grad():  # bounds close together and raw log-variances on both sides of them: both softplus matter
+        ens.max_logvar.fill_(0.3)
+        ens.min_logvar.fill_(-1.0)
+        ens.biases[-1][..., ens.out_dim :] += th.linspace(-4.0, 4.0, ens.out_dim)
+    rows = th.randn(3, 50, 5) * 3
+    for dtype, tol in ((th.float32, 1e-5), (th.bfloat16, 1e-5)):
+        pw = ens.planning_weights(th.arange(3), dtype)
+        ref_mean, ref_logvar = ens.rollout_step(pw, rows)
+        mean, std = ens.rollout_mean_std(pw, rows)
+        assert std.dtype == mean.dtype == th.float32
+        th.testing.assert_close(mean, ref_mean, rtol=tol, atol=tol)
+        th.testing.assert_close(std, ref_logvar.mul(0.5).exp(), rtol=tol, atol=tol)
+        assert float(ref_logvar.max()) > 0.0 and float(ref_logvar.min()) < -0.9  # near both bounds
+        # The results live in buffers: the next call on the same shape overwrites them, not a new tensor.
+        mean2, std2 = ens.rollout_mean_std(pw, rows * 0.5)
+        assert mean2.data_ptr() == mean.data_ptr() and std2.data_ptr() == std.data_ptr()
+
+
 def test_folded_target_normalizer_is_exact() -> None:
     th.manual_seed(0)
     ens = ProbabilisticEnsemble(3, 2, ensemble_size=3, hidden_sizes=(16,), learn_reward=True)

@@ -12,7 +12,7 @@ import torch as th
 
 from sb3_psmpc.benchmark import PlannerConfig, main, make_ensemble, with_realistic_deltas
 from sb3_psmpc.dynamics import ProbabilisticEnsemble
-from sb3_psmpc.planning import CEMOptimizer, Planner, TrajectoryEvaluator, auto_planning_dtype
+from sb3_psmpc.planning import CEMOptimizer, Planner, TrajectoryEvaluator, auto_planning_dtype, cpu_has_native_bf16
 from sb3_psmpc.rewards import half_cheetah_reward
 
 OBS, ACT = 17, 6
@@ -50,9 +50,10 @@ def test_bf16_returns_agree_with_fp32(propagation: str) -> None:
         assert len(top_ref & top_low) >= 7
 
 
-def test_auto_dtype_is_bf16_only_on_a_cpu_with_amx() -> None:
-    has_amx = th.cpu._is_amx_tile_supported()
-    assert auto_planning_dtype(th.device("cpu")) == (th.bfloat16 if has_amx else th.float32)
+def test_auto_dtype_is_bf16_only_on_a_cpu_with_native_bf16() -> None:
+    native = th.cpu._is_amx_tile_supported() or th.cpu._is_avx512_bf16_supported()
+    assert cpu_has_native_bf16() == native
+    assert auto_planning_dtype(th.device("cpu")) == (th.bfloat16 if native else th.float32)
     assert auto_planning_dtype(th.device("cuda")) == th.float32  # bf16 on GPUs was never measured
     ens = small_ensemble()
     auto = TrajectoryEvaluator(ens, half_cheetah_reward, None, 6, "tsinf", None)
