@@ -1,8 +1,9 @@
 # PSMPC hyperparameters in RL Zoo format, tuned for speed on a 2-core CPU (see docs/benchmarks.md).
 # The class defaults are PETS' (5 x 4x200 SiLU, population 500, 50 elites, 5 iterations, horizon 30,
 # 20 particles); these entries trade planner size for wall-clock at the budgets of the benchmarks.
-# planning_dtype: the class default "auto" plans in bf16 on a CPU with AMX or AVX512-BF16 (fp32 elsewhere). Entries whose
-# documented results were measured in fp32 and not re-run in bf16 pin float32, so that they reproduce them.
+# planning_dtype: the class default "auto" plans in bf16 on a CPU with AMX or AVX512-BF16 (fp32 elsewhere).
+# Entries whose documented results were measured in fp32 and not re-run in bf16 pin float32, so that they
+# reproduce them.
 Pendulum-v1:
   n_timesteps: 2000
   policy: MlpPolicy
@@ -46,9 +47,9 @@ InvertedPendulum-v5:
   # two such models but scored 1000/1000/490 on a fresh 3-seed sweep, against 1000/1000/1000 for this config
   # (docs/benchmarks.md, fourth session), so this config stays.
   horizon: 15
-  # fp32, not the "auto" default (bf16 on AMX/AVX512-BF16 CPUs): bf16 planning scored 575/1000/484 at 3,000 steps against
-  # fp32's 1000/1000/1000, and on a trained IP model it moves the chosen action by half the planner's own seed
-  # noise, the most of any env checked (docs/benchmarks.md, sixth session).
+  # fp32, not the "auto" default (bf16 on AMX/AVX512-BF16 CPUs): bf16 planning scored 575/1000/484 at 3,000
+  # steps against fp32's 1000/1000/1000, and on a trained IP model it moves the chosen action by half the
+  # planner's own seed noise, the most of any env checked (docs/benchmarks.md, sixth session).
   planning_dtype: float32
   population_size: 200
   num_elites: 20
