@@ -69,9 +69,13 @@ def collect_states(model: PSMPC, env_id: str, seed: int, n_states: int, max_step
 
 
 def check_model(env_id: str, path: str, seed: int, n_states: int, max_steps: int) -> dict[str, float]:
-    model = PSMPC.load(path, env=gym.make(env_id), device="cpu")
+    # fp32 whatever the model was saved with: a model saved with planning_dtype="auto" plans in bf16 on this CPU,
+    # and the reference (and the episode the states come from) must not be.
+    model = PSMPC.load(path, env=gym.make(env_id), device="cpu", planning_dtype="float32")
     policy = model.policy
     ev32 = policy.evaluator
+    if ev32.prepare_weights(None, th.device("cpu")).dtype != th.float32:
+        raise RuntimeError(f"{path}: the reference evaluator does not plan in float32")
     ev16 = TrajectoryEvaluator(
         ev32.ensemble, ev32.reward_fn, ev32.termination_fn, ev32.num_particles, ev32.propagation, th.bfloat16, ev32.frozen_dims
     )
