@@ -183,6 +183,10 @@ class TrajectoryEvaluator:
         returns = th.zeros(n_rows_groups, group_rows, device=device)
         alive = th.ones(n_rows_groups, group_rows, dtype=th.bool, device=device)
         flat_act = act_in.reshape(rows, act_dim)  # a view: (G, R) merge over the row-major buffer
+        # At t = 0 every particle of a candidate in one group starts from the same observation with the same
+        # action, so their model inputs are identical: predict each (group, candidate) once and broadcast.
+        copies = n_particles if mode == "fixed" else per_group // (n_envs * n_cand)
+        distinct = group_rows // copies
 
         for t in range(horizon):
             actions_t = action_sequences[:, :, t, :]
@@ -198,6 +202,15 @@ class TrajectoryEvaluator:
                 mean, _ = ens.rollout_mean_std(pw, inputs.expand(n_groups, -1, -1))
                 mean = mean.mean(dim=0, keepdim=True)
                 th.add(state, mean[..., :obs_dim], out=next_state)
+            elif t == 0 and copies > 1:
+                first = inputs.view(n_rows_groups, distinct, copies, -1)[:, :, 0].contiguous()
+                mean, std = ens.rollout_mean_std(pw, first)
+                mean, std = mean.unsqueeze(2), std.unsqueeze(2)  # (G, distinct, 1, out): broadcast over the copies
+                th.randn(noise.shape, generator=generator, device=device, out=noise)
+                grouped = (n_rows_groups, distinct, copies, obs_dim)
+                th.add(state.view(grouped), mean[..., :obs_dim], out=next_state.view(grouped))
+                next_state.view(grouped).addcmul_(std[..., :obs_dim], noise.view(grouped))
+                mean = mean.expand(-1, -1, copies, -1)  # for a learned reward below
             else:
                 mean, std = ens.rollout_mean_std(pw, inputs)
                 th.randn(noise.shape, generator=generator, device=device, out=noise)

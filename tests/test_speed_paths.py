@@ -153,3 +153,45 @@ def test_benchmark_n_envs_and_refit_write_json(tmp_path: Path) -> None:
     refit = main(["refit", "--tiny", "--json", str(tmp_path / "refit.json")])["refit"]
     assert refit["epochs_run_batched"] == refit["epochs"] and refit["epochs_run_loop"] == [refit["epochs"]] * 5
     assert refit["speedup"] > 0
+
+
+@pytest.mark.parametrize("learn_reward", [False, True])
+def test_first_step_predicts_each_candidate_once_and_matches_a_plain_rollout(learn_reward: bool) -> None:
+    """At t = 0 all particles of a candidate share their input: one model row per candidate, same returns as a
+    particle-by-particle rollout through ``predict`` with the evaluator's noise."""
+    th.manual_seed(0)
+    ens = ProbabilisticEnsemble(3, 2, ensemble_size=3, hidden_sizes=(16, 16), learn_reward=learn_reward)
+    n_envs, n_cand, horizon, n_part = 2, 5, 3, 6
+    obs, cand = th.randn(n_envs, 3), th.rand(n_envs, n_cand, horizon, 2) * 2 - 1
+    members = th.tensor([2, 0])
+    reward = None if learn_reward else (lambda o, a, n: -(n**2).sum(-1) - 0.1 * (a**2).sum(-1))
+    ev = TrajectoryEvaluator(ens, reward, None, n_part, "tsinf", th.float32)
+    shapes: list[tuple[int, ...]] = []
+    original = ens.rollout_mean_std
+
+    def recording(pw, raw_inputs):  # type: ignore[no-untyped-def]
+        shapes.append(tuple(raw_inputs.shape))
+        return original(pw, raw_inputs)
+
+    ens.rollout_mean_std = recording  # type: ignore[method-assign]
+    got = ev.evaluate(obs, cand, members, th.Generator().manual_seed(1))
+    assert shapes == [(n_envs, n_cand, 5)] + [(n_envs, n_cand * n_part, 5)] * (horizon - 1)
+
+    gen = th.Generator().manual_seed(1)
+    state = obs[:, None].expand(n_envs, n_cand * n_part, 3).clone()
+    returns = th.zeros(n_envs, n_cand * n_part)
+    with th.no_grad():
+        for t in range(horizon):
+            act = cand[:, :, t].repeat_interleave(n_part, dim=1)
+            mean, logvar = ens.predict(state.reshape(-1, 3), act.reshape(-1, 2))
+            mean = mean.view(3, n_envs, -1, mean.shape[-1])[members, th.arange(n_envs)]
+            logvar = logvar.view(3, n_envs, -1, logvar.shape[-1])[members, th.arange(n_envs)]
+            noise = th.randn(n_envs, n_cand * n_part, 3, generator=gen)
+            nxt = state + mean[..., :3] + logvar[..., :3].mul(0.5).exp() * noise
+            if learn_reward:
+                returns += mean[..., 3]
+            else:
+                assert reward is not None
+                returns += reward(state.reshape(-1, 3), act.reshape(-1, 2), nxt.reshape(-1, 3)).view(n_envs, -1)
+            state = nxt
+    th.testing.assert_close(got, returns.view(n_envs, n_cand, n_part).mean(-1), rtol=1e-4, atol=1e-5)
