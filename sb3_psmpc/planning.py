@@ -185,7 +185,7 @@ class TrajectoryEvaluator:
         flat_act = act_in.reshape(rows, act_dim)  # a view: (G, R) merge over the row-major buffer
         # At t = 0 every particle of a candidate in one group starts from the same observation with the same
         # action, so their model inputs are identical: predict each (group, candidate) once and broadcast.
-        copies = n_particles if mode == "fixed" else per_group // (n_envs * n_cand)
+        copies = act_dst.shape[-2]  # a candidate's particles per group: the axis its action is broadcast over
         distinct = group_rows // copies
 
         for t in range(horizon):
@@ -202,20 +202,19 @@ class TrajectoryEvaluator:
                 mean, _ = ens.rollout_mean_std(pw, inputs.expand(n_groups, -1, -1))
                 mean = mean.mean(dim=0, keepdim=True)
                 th.add(state, mean[..., :obs_dim], out=next_state)
-            elif t == 0 and copies > 1:
-                first = inputs.view(n_rows_groups, distinct, copies, -1)[:, :, 0].contiguous()
-                mean, std = ens.rollout_mean_std(pw, first)
-                mean, std = mean.unsqueeze(2), std.unsqueeze(2)  # (G, distinct, 1, out): broadcast over the copies
+            else:
+                if t == 0 and copies > 1:
+                    model_in = inputs.view(n_rows_groups, distinct, copies, -1)[:, :, 0].contiguous()
+                    grouped = (n_rows_groups, distinct, copies, obs_dim)
+                else:
+                    model_in, grouped = inputs, (n_rows_groups, group_rows, 1, obs_dim)
+                mean, std = ens.rollout_mean_std(pw, model_in)
+                # (G, rows predicted, 1, out): broadcast over the copies that were not predicted.
+                mean, std = mean.unsqueeze(2).expand(*grouped[:3], -1), std.unsqueeze(2)
                 th.randn(noise.shape, generator=generator, device=device, out=noise)
-                grouped = (n_rows_groups, distinct, copies, obs_dim)
+                # next = state + mean + std * noise
                 th.add(state.view(grouped), mean[..., :obs_dim], out=next_state.view(grouped))
                 next_state.view(grouped).addcmul_(std[..., :obs_dim], noise.view(grouped))
-                mean = mean.expand(-1, -1, copies, -1)  # for a learned reward below
-            else:
-                mean, std = ens.rollout_mean_std(pw, inputs)
-                th.randn(noise.shape, generator=generator, device=device, out=noise)
-                th.add(state, mean[..., :obs_dim], out=next_state)  # next = state + mean + std * noise
-                next_state.addcmul_(std[..., :obs_dim], noise)
             if self.frozen_dims is not None:
                 next_state[..., self.frozen_dims] = state[..., self.frozen_dims]
             flat_obs, flat_next = state.view(rows, obs_dim), next_state.view(rows, obs_dim)

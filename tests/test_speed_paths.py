@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import torch as th
 
-from sb3_psmpc.benchmark import PlannerConfig, main, make_ensemble, with_realistic_deltas
+from sb3_psmpc.benchmark import PlannerConfig, _record_model_calls, main, make_ensemble, with_realistic_deltas
 from sb3_psmpc.dynamics import ProbabilisticEnsemble
 from sb3_psmpc.planning import CEMOptimizer, Planner, TrajectoryEvaluator, auto_planning_dtype, cpu_has_native_bf16
 from sb3_psmpc.rewards import half_cheetah_reward
@@ -166,15 +166,9 @@ def test_first_step_predicts_each_candidate_once_and_matches_a_plain_rollout(lea
     members = th.tensor([2, 0])
     reward = None if learn_reward else (lambda o, a, n: -(n**2).sum(-1) - 0.1 * (a**2).sum(-1))
     ev = TrajectoryEvaluator(ens, reward, None, n_part, "tsinf", th.float32)
-    shapes: list[tuple[int, ...]] = []
-    original = ens.rollout_mean_std
-
-    def recording(pw, raw_inputs):  # type: ignore[no-untyped-def]
-        shapes.append(tuple(raw_inputs.shape))
-        return original(pw, raw_inputs)
-
-    ens.rollout_mean_std = recording  # type: ignore[method-assign]
-    got = ev.evaluate(obs, cand, members, th.Generator().manual_seed(1))
+    results: list[th.Tensor] = []
+    shapes = _record_model_calls(ens, lambda: results.append(ev.evaluate(obs, cand, members, th.Generator().manual_seed(1))))
+    (got,) = results
     assert shapes == [(n_envs, n_cand, 5)] + [(n_envs, n_cand * n_part, 5)] * (horizon - 1)
 
     gen = th.Generator().manual_seed(1)
