@@ -1,8 +1,10 @@
-"""The transition store the ensemble is fitted on (``D'`` of Algorithm 2).
+"""The data sets of Algorithm 2: the transitions the ensemble is fitted on (``D``), and the planner-labelled
+states the actor is distilled from (``D'``).
 
 An SB3 :class:`~stable_baselines3.common.buffers.ReplayBuffer`, so ``save_replay_buffer``/``load_replay_buffer``
-and ``CheckpointCallback(save_replay_buffer=True)`` work as for SAC. It holds raw (unnormalised) observations;
-``timeouts`` mark truncations so that only real terminations count as terminal.
+and ``CheckpointCallback(save_replay_buffer=True)`` work as for SAC, and carry both data sets in one file. It
+holds raw (unnormalised) observations; ``timeouts`` mark truncations so that only real terminations count as
+terminal.
 """
 
 from __future__ import annotations
@@ -12,7 +14,7 @@ from typing import NamedTuple
 import numpy as np
 from stable_baselines3.common.buffers import ReplayBuffer
 
-__all__ = ["TransitionBuffer", "Transitions"]
+__all__ = ["LabelChunk", "TransitionBuffer", "Transitions"]
 
 
 class Transitions(NamedTuple):
@@ -25,11 +27,23 @@ class Transitions(NamedTuple):
     terminated: np.ndarray
 
 
+class LabelChunk(NamedTuple):
+    """States of ``D'`` with the planner's actions there, made before actor fit number ``made_at``."""
+
+    made_at: int
+    states: np.ndarray
+    labels: np.ndarray
+
+
 class TransitionBuffer(ReplayBuffer):
-    """Replay buffer of raw transitions with whole-buffer access for model fitting.
+    """Replay buffer of raw transitions with whole-buffer access for model fitting, and the distillation data.
 
     Takes the arguments of :class:`~stable_baselines3.common.buffers.ReplayBuffer`; timeouts are always
     tracked (``handle_timeout_termination=True``) so that :attr:`Transitions.terminated` excludes truncations.
+
+    :attr:`label_chunks` (the labelled data set ``D'``) and :attr:`actor_states` (states the actor visited since
+    its last fit, waiting for labels) live here, not on the algorithm, so that a saved replay buffer resumes
+    distillation with every label it had.
     """
 
     def __init__(self, *args, **kwargs) -> None:  # type: ignore[no-untyped-def]
@@ -37,7 +51,17 @@ class TransitionBuffer(ReplayBuffer):
         kwargs.setdefault("optimize_memory_usage", False)
         if kwargs["optimize_memory_usage"]:
             raise ValueError("TransitionBuffer needs next observations stored: optimize_memory_usage must be False")
+        if not kwargs["handle_timeout_termination"]:
+            raise ValueError("TransitionBuffer tracks timeouts to tell truncations from terminations: it cannot be turned off")
         super().__init__(*args, **kwargs)
+        self.label_chunks: list[LabelChunk] = []
+        self.actor_states: list[np.ndarray] = []
+
+    def __setstate__(self, state: dict) -> None:
+        # A buffer pickled before the distillation data moved here has none.
+        state.setdefault("label_chunks", [])
+        state.setdefault("actor_states", [])
+        self.__dict__.update(state)
 
     def num_transitions(self) -> int:
         return self.size() * self.n_envs

@@ -7,6 +7,7 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.callbacks import EvalCallback
 from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.vec_env import sync_envs_normalization
 
 __all__ = ["ActorEvalCallback"]
 
@@ -26,15 +27,24 @@ class ActorEvalCallback(EvalCallback):
         self.actor_results: list[tuple[int, float]] = []
 
     def _on_step(self) -> bool:
-        actor = getattr(self.model, "actor", None)
-        if actor is not None and self.eval_freq > 0 and self.n_calls % self.eval_freq == 0:
-            returns, _ = evaluate_policy(
-                actor,
-                self.eval_env,
-                n_eval_episodes=self.n_eval_episodes,
-                deterministic=self.deterministic,
-                return_episode_rewards=True,
-            )
+        model: Any = self.model  # a PSMPC (act_with, actor); SB3 types it as BaseAlgorithm
+        if getattr(model, "actor", None) is not None and self.eval_freq > 0 and self.n_calls % self.eval_freq == 0:
+            if model.get_vec_normalize_env() is not None:
+                # What the parent does before its own evaluation: the eval env normalises with the training stats.
+                sync_envs_normalization(self.training_env, self.eval_env)
+            # Through the model, not model.actor: PSMPC.predict un-normalises a VecNormalize-d observation first.
+            acting_with = model.act_with
+            model.act_with = "actor"
+            try:
+                returns, _ = evaluate_policy(
+                    model,
+                    self.eval_env,
+                    n_eval_episodes=self.n_eval_episodes,
+                    deterministic=self.deterministic,
+                    return_episode_rewards=True,
+                )
+            finally:
+                model.act_with = acting_with
             mean = float(np.mean(returns))
             self.actor_results.append((self.num_timesteps, mean))
             # Recorded before the parent's evaluation, whose logger.dump() then writes both.

@@ -12,7 +12,7 @@ import sys
 import time
 import warnings
 import zipfile
-from typing import Any, ClassVar, NamedTuple, TypeVar, cast
+from typing import Any, ClassVar, TypeVar, cast
 
 import gymnasium as gym
 import numpy as np
@@ -28,7 +28,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 from stable_baselines3.common.utils import safe_mean
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_psmpc.buffers import TransitionBuffer, Transitions
+from sb3_psmpc.buffers import LabelChunk, TransitionBuffer, Transitions
 from sb3_psmpc.dynamics import HOLDOUT_SELECTIONS, LOSS_TYPES, MIN_FIT_TRANSITIONS
 from sb3_psmpc.policies import LABEL_WARM_STARTS, ActorPolicy, MPCPolicy, PlanState
 from sb3_psmpc.rewards import GoalEnvReward, get_reward_spec, goal_layout, is_goal_space, resolve_reward_fn
@@ -39,14 +39,6 @@ SelfPSMPC = TypeVar("SelfPSMPC", bound="PSMPC")
 EXPLORATIONS = ("thompson", "none")
 RELABEL_MODES = ("ensemble-mean", "member", "executed", "executed+ensemble-mean", "executed+member")
 LABEL_SOURCES = ("buffer", "actor")
-
-
-class LabelChunk(NamedTuple):
-    """States of D' with the planner's actions there, made before actor fit number ``made_at``."""
-
-    made_at: int
-    states: np.ndarray
-    labels: np.ndarray
 
 
 def _env_id(env: GymEnv | str | None) -> str | None:
@@ -105,6 +97,7 @@ class PSMPC(BaseAlgorithm):
         ``sb3_psmpc.rewards.PLANNING_REWARDS``; defaults to the known reward of the env id
     :param termination_fn: batched torch ``(obs, action, next_obs) -> (N,) bool``; defaults to the env id's
     :param learn_reward: make the ensemble predict the reward; ``None``: only when no reward function is known
+        (resolved when the model is built, and saved resolved, so that a load builds the head its weights fit)
     :param planning_dtype: the planner's matmul dtype: ``"auto"`` (bfloat16 on a CPU with native bf16 matmuls,
         AMX or AVX512-BF16, where it was measured 1.6-2.5x faster and close to fp32 on trained models; float32
         elsewhere), ``"float32"`` or ``"bfloat16"``.
@@ -237,6 +230,15 @@ class PSMPC(BaseAlgorithm):
             raise ValueError(
                 f"learning_starts must be an int >= 0 (random env steps before planning), got {learning_starts!r}"
             )
+        for name, value in (
+            ("ensemble_size", ensemble_size),
+            ("horizon", horizon),
+            ("population_size", population_size),
+            ("cem_iterations", cem_iterations),
+            ("num_particles", num_particles),
+        ):
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                raise ValueError(f"{name} must be an int >= 1, got {value!r}")
         if exploration not in EXPLORATIONS:
             raise ValueError(f"exploration must be one of {EXPLORATIONS}, got {exploration!r}")
         if model_loss not in LOSS_TYPES:
@@ -288,11 +290,9 @@ class PSMPC(BaseAlgorithm):
         self.label_warm_start = label_warm_start
         self.plan_with_actor = plan_with_actor  # MPCPolicy checks that there is an actor to plan with
         self._act_with = "planner"
-        # The actor's data set D' with labels, in chunks tagged by the actor fit they were made before.
-        self._distill_chunks: list[LabelChunk] = []
+        # D' (labelled states, in chunks tagged by the actor fit they were made before) and the DAgger states of
+        # label_from="actor" live in the replay buffer; this counts the actor's fits, the chunks' clock.
         self._actor_fits = 0
-        # States the actor visited since its last fit, the DAgger states of label_from="actor".
-        self._actor_states: list[np.ndarray] = []
         self.env_id = env_id
         self._n_updates = 0
         self._episodes_since_fit = 0
@@ -304,6 +304,11 @@ class PSMPC(BaseAlgorithm):
                 raise ValueError(
                     f"Unsupported action space {type(self.action_space).__name__} ({self.action_space}): "
                     "PSMPC plans continuous actions and needs a gymnasium.spaces.Box"
+                )
+            if len(self.action_space.shape) != 1:
+                raise ValueError(
+                    f"Unsupported action space {self.action_space}: PSMPC plans flat action vectors and needs a 1-D Box "
+                    f"(this one has shape {self.action_space.shape}); flatten it with a gymnasium.ActionWrapper"
                 )
             if not (np.isfinite(self.action_space.low).all() and np.isfinite(self.action_space.high).all()):
                 raise ValueError(f"The action space {self.action_space} must have finite bounds for the planner to sample")
@@ -317,6 +322,13 @@ class PSMPC(BaseAlgorithm):
         reward_fn = user_reward_fn if user_reward_fn is not None else (spec.reward_fn if spec else self._goal_reward_fn)
         termination_fn = self.termination_fn if self.termination_fn is not None else (spec.termination_fn if spec else None)
         learn_reward = self.learn_reward if self.learn_reward is not None else reward_fn is None
+        if not learn_reward and reward_fn is None:
+            raise ValueError(
+                f"No reward function for env {self.env_id!r}: this model plans with a known reward (learn_reward=False; "
+                "a loaded model keeps the choice it was trained with, so its weights fit), but none is registered for "
+                "this env id and no reward_fn was given. Call sb3_psmpc.register_reward(...) first, or pass reward_fn= "
+                "(to PSMPC.load: custom_objects={'reward_fn': fn})."
+            )
         if learn_reward and self.learn_reward is None:
             warnings.warn(
                 f"No reward function is known for env {self.env_id!r} and none was given (reward_fn=...): the ensemble "
@@ -346,6 +358,9 @@ class PSMPC(BaseAlgorithm):
         self._setup_lr_schedule()
         self.set_random_seed(self.seed)
         reward_fn, termination_fn, learn_reward = self._resolve_rewards()
+        # Saved resolved: on load the registry may differ, and a head with or without the reward output must
+        # match the saved weights.
+        self.learn_reward = learn_reward
         if self.reward_fn is not None:
             self._check_reward_fn(resolve_reward_fn(self.reward_fn), "reward_fn")
         if self.termination_fn is not None:
@@ -379,7 +394,9 @@ class PSMPC(BaseAlgorithm):
         policy_kwargs["plan_with_actor"] = self.plan_with_actor
         policy_kwargs.update(user_kwargs)
         n_envs = self.n_envs
-        self._actor_episodes_left = np.zeros(n_envs, dtype=np.int64)
+        saved_alternation = getattr(self, "_actor_episodes_left", None)  # set by load: resume where it was
+        if saved_alternation is None or len(saved_alternation) != n_envs:
+            self._actor_episodes_left = np.zeros(n_envs, dtype=np.int64)
         self.policy = self.policy_class(self.observation_space, self.action_space, self.lr_schedule, **policy_kwargs)
         self.policy = self.policy.to(self.device)
 
@@ -474,7 +491,7 @@ class PSMPC(BaseAlgorithm):
             assert self.policy.actor is not None
             actions[~planning], _ = self.policy.actor.predict(obs[~planning], deterministic=False)
             if self.label_from == "actor":
-                self._actor_states.append(obs[~planning])
+                self.replay_buffer.actor_states.append(obs[~planning])
         return actions
 
     def _current_obs(self) -> np.ndarray:
@@ -494,6 +511,8 @@ class PSMPC(BaseAlgorithm):
         assert self.env is not None
         new_obs, rewards, dones, infos = self.env.step(actions)
         self.num_timesteps += self.env.num_envs
+        # As SAC does every step: a learning-rate schedule is read at the progress of the refit that uses it.
+        self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
         callback.update_locals(locals())
         if not callback.on_step():
             return False
@@ -542,6 +561,7 @@ class PSMPC(BaseAlgorithm):
         if self._n_updates == 0:
             self._check_known_reward(data)
         self.policy.set_training_mode(True)
+        learning_rate = self.lr_schedule(self._current_progress_remaining)
         report = self.policy.ensemble.fit(
             data.obs,
             data.actions,
@@ -550,7 +570,7 @@ class PSMPC(BaseAlgorithm):
             optimizer=self.policy.model_optimizer,
             epochs=self.model_epochs,
             batch_size=self.batch_size,
-            learning_rate=self.lr_schedule(self._current_progress_remaining),
+            learning_rate=learning_rate,
             holdout_ratio=self.holdout_ratio,
             patience=self.patience,
             loss_type=self.model_loss,
@@ -562,6 +582,7 @@ class PSMPC(BaseAlgorithm):
         self.policy.set_training_mode(False)
         self._n_updates += 1
         self._episodes_since_fit = 0
+        self.logger.record("train/learning_rate", learning_rate)
         self.logger.record("train/model_loss", report.train_loss)
         self.logger.record("train/holdout_mse", report.holdout_mse)
         self.logger.record("train/holdout_nll", report.holdout_nll)
@@ -618,30 +639,31 @@ class PSMPC(BaseAlgorithm):
             labels = self.policy.label_states(states, self.relabel.removeprefix("executed+"), warm_start=self.label_warm_start)
             self.logger.record("time/label_time_per_state", (time.perf_counter() - began) / len(states))
             self._add_labels(states, labels)
-        self._actor_states = []  # DAgger states are labelled once, by the planner current at this fit
+        buffer = self.replay_buffer
+        buffer.actor_states = []  # DAgger states are labelled once, by the planner current at this fit
         if self.label_max_age is not None:
             max_age = self.label_max_age
-            self._distill_chunks = [c for c in self._distill_chunks if self._actor_fits - c.made_at < max_age]
+            buffer.label_chunks = [c for c in buffer.label_chunks if self._actor_fits - c.made_at < max_age]
         self._actor_fits += 1
-        if not self._distill_chunks:
+        if not buffer.label_chunks:
             return
-        dataset_states = np.concatenate([c.states for c in self._distill_chunks])
-        dataset_labels = np.concatenate([c.labels for c in self._distill_chunks])
+        dataset_states = np.concatenate([c.states for c in buffer.label_chunks])
+        dataset_labels = np.concatenate([c.labels for c in buffer.label_chunks])
         nll = self.policy.actor.fit(dataset_states, dataset_labels, self.actor_epochs, self.actor_batch_size)
         self.logger.record("train/actor_nll", nll)
         self.logger.record("train/actor_dataset_size", len(dataset_states))
 
     def _states_to_label(self, rng: np.random.Generator) -> np.ndarray:
         n_states = self.label_states_per_iter
-        if not self._actor_states:  # label_from="buffer", or no actor episode yet
+        if not self.replay_buffer.actor_states:  # label_from="buffer", or no actor episode yet
             return self.replay_buffer.sample_states(n_states, rng)
-        visited = np.concatenate(self._actor_states)  # emptied by train_actor once labelled
+        visited = np.concatenate(self.replay_buffer.actor_states)  # emptied by train_actor once labelled
         if len(visited) >= n_states:
             return visited[rng.choice(len(visited), size=n_states, replace=False)]
         return np.concatenate([visited, self.replay_buffer.sample_states(n_states - len(visited), rng)])
 
     def _add_labels(self, states: np.ndarray, labels: np.ndarray) -> None:
-        self._distill_chunks.append(LabelChunk(self._actor_fits, states, labels))
+        self.replay_buffer.label_chunks.append(LabelChunk(self._actor_fits, states, labels))
 
     @property
     def actor(self) -> ActorPolicy | None:
@@ -668,9 +690,17 @@ class PSMPC(BaseAlgorithm):
         episode_start: np.ndarray | None = None,
         deterministic: bool = False,
     ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
-        """Act with the planner or the distilled actor, as :attr:`act_with` says (same signature as SB3)."""
+        """Act with the planner or the distilled actor, as :attr:`act_with` says (same signature as SB3).
+
+        ``observation`` is what the model's env returns, as for SAC: under ``VecNormalize`` a normalised
+        observation, which is un-normalised here with that env's running statistics, because the ensemble, the
+        planner and the actor all work on raw states (:meth:`policy.predict <MPCPolicy.predict>` and an exported
+        actor take raw observations).
+        """
         if isinstance(observation, dict) and self._goal_layout is not None:
             observation = self._flatten_goal_obs(observation)
+        if self._vec_normalize_env is not None:
+            observation = cast(np.ndarray, self._vec_normalize_env.unnormalize_obs(np.asarray(observation)))
         if self._act_with == "actor":
             assert self.policy.actor is not None
             return self.policy.actor.predict(observation, state, episode_start, deterministic)
@@ -714,8 +744,6 @@ class PSMPC(BaseAlgorithm):
             *super()._excluded_save_params(),
             "replay_buffer",
             "_plan_state",
-            "_distill_chunks",
-            "_actor_states",
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
@@ -726,7 +754,8 @@ class PSMPC(BaseAlgorithm):
         return names, []
 
     def save_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
-        """Pickle the transition buffer (used by ``CheckpointCallback(save_replay_buffer=True)``)."""
+        """Pickle the transition buffer, with the distillation labels it holds (used by
+        ``CheckpointCallback(save_replay_buffer=True)``)."""
         save_to_pkl(path, self.replay_buffer, self.verbose)
 
     def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
@@ -759,21 +788,43 @@ class PSMPC(BaseAlgorithm):
         if isinstance(env, gym.Env) and is_goal_space(env.observation_space):
             env = FlattenObservation(env)
         rewind = path.tell() if isinstance(path, io.IOBase) and path.seekable() else None
-        with warnings.catch_warnings():
-            # SB3 only warns when a pickled attribute cannot be restored; for us that is a broken file.
-            warnings.filterwarnings("error", message="Could not deserialize object")
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.filterwarnings("always", message="Could not deserialize object")
             try:
                 data, params, _ = load_from_zip_file(path, custom_objects=custom_objects, device="cpu")
                 missing = [key for key in ("policy_class", "observation_space", "action_space") if key not in (data or {})]
-                missing += [name for name in cls._SAVED_STATE_DICTS if name not in params]
-                if missing:
-                    raise KeyError(f"missing from the file: {missing}")
             except (FileNotFoundError, IsADirectoryError, PermissionError):
                 raise  # the path is wrong, not the file
-            except (zipfile.BadZipFile, EOFError, RuntimeError, KeyError, UserWarning, ValueError, OSError) as error:
+            except (zipfile.BadZipFile, EOFError, RuntimeError, KeyError, ValueError, OSError) as error:
                 raise ValueError(
                     f"Could not load a {cls.__name__} model from {path!r}: the file is truncated or corrupt ({error})"
                 ) from error
+        unrestored = []
+        for warning in caught:
+            name = str(warning.message).removeprefix("Could not deserialize object ").split(".", 1)[0]
+            if name == "lr_schedule":  # rebuilt from learning_rate by _setup_model: SB3's warning is enough
+                warnings.warn(warning.message, stacklevel=2)
+            elif name not in missing:
+                unrestored.append(name)
+        if unrestored:
+            # SB3 would warn and go on without them; a model without its reward_fn (say) would plan another task.
+            raise ValueError(
+                f"Could not restore {unrestored} from {path!r} (pickled by another Python or package version, their "
+                f"code moved, or the file is damaged); pass them to load: "
+                f"custom_objects={{{', '.join(map(repr, unrestored))}: ...}}"
+            )
+        policy_class = (data or {}).get("policy_class")
+        if isinstance(policy_class, type) and not issubclass(policy_class, MPCPolicy):
+            raise ValueError(
+                f"{path!r} holds a model with policy {policy_class.__name__}, not a {cls.__name__} model: load it "
+                "with the algorithm that saved it (e.g. SAC.load)"
+            )
+        missing += [name for name in cls._SAVED_STATE_DICTS if name not in params]
+        if missing:
+            raise ValueError(
+                f"Could not load a {cls.__name__} model from {path!r}: the file is truncated or corrupt "
+                f"(missing from the file: {missing})"
+            )
         if rewind is not None:
             cast(io.IOBase, path).seek(rewind)
         return super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)

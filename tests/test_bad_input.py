@@ -179,3 +179,79 @@ def test_missing_weights_in_save_file(saved_model, tmp_path) -> None:
     rewrite_zip(saved_model, broken, lambda name, data: None if name == "policy.pth" else data)
     with pytest.raises(ValueError, match="truncated or corrupt"):
         PSMPC.load(broken)
+
+
+def test_multidimensional_action_box_is_refused_at_construction() -> None:
+    env = SpaceEnv(spaces.Box(-1, 1, (2,), np.float32), spaces.Box(-1, 1, (2, 1), np.float32))
+    with pytest.raises(ValueError, match=r"1-D Box .*shape \(2, 1\)"):
+        PSMPC("MlpPolicy", env, reward_fn=point_reward)
+
+
+@pytest.mark.parametrize("name", ["horizon", "cem_iterations", "population_size", "num_particles", "ensemble_size"])
+def test_planner_sizes_below_one_are_refused(name: str) -> None:
+    with pytest.raises(ValueError, match=f"{name} must be an int >= 1, got 0"):
+        PSMPC("MlpPolicy", "Pendulum-v1", **{name: 0})
+
+
+def test_a_model_of_another_algorithm_is_named_not_called_corrupt(tmp_path) -> None:
+    from stable_baselines3 import SAC
+
+    SAC("MlpPolicy", "Pendulum-v1", policy_kwargs=dict(net_arch=[8])).save(tmp_path / "sac")
+    with pytest.raises(ValueError, match="policy SACPolicy, not a PSMPC model") as info:
+        PSMPC.load(tmp_path / "sac")
+    assert "corrupt" not in str(info.value)
+
+
+def test_an_object_that_cannot_be_unpickled_is_named_with_the_fix(saved_model, tmp_path) -> None:
+    def break_reward_fn(name: str, payload: bytes) -> bytes:
+        if name != "data":
+            return payload
+        data = json.loads(payload)
+        # A pickled function whose module no longer has it, as after a refactor: unpickling raises AttributeError.
+        data["reward_fn"] = {":type:": "<class 'function'>", ":serialized:": _pickled_missing_function()}
+        return json.dumps(data).encode()
+
+    broken = tmp_path / "moved_reward.zip"
+    rewrite_zip(saved_model, broken, break_reward_fn)
+    with pytest.raises(ValueError, match=r"Could not restore \['reward_fn'\].*custom_objects=\{'reward_fn': \.\.\.\}"):
+        PSMPC.load(broken)
+    loaded = PSMPC.load(broken, custom_objects={"reward_fn": None})
+    assert loaded.reward_fn is None and not loaded.policy.learn_reward
+
+
+def _pickled_missing_function() -> str:
+    import base64
+
+    # pickle's reference to a module attribute (protocol 0, GLOBAL) that the module no longer has.
+    return base64.b64encode(b"csb3_psmpc.rewards\nno_such_reward\n.").decode()
+
+
+def test_the_reward_choice_is_saved_so_a_load_fits_the_weights(tiny_kwargs, tmp_path, monkeypatch) -> None:
+    from sb3_psmpc import register_reward
+    from sb3_psmpc.rewards import REWARD_SPECS
+
+    env_id = "PointForLoadTest-v0"
+    gym.register(env_id, entry_point=PointEnv, max_episode_steps=40)
+    try:
+        # Trained with a registered reward; loaded where it is not registered: a clear error, not a size mismatch.
+        register_reward(env_id, point_reward)
+        model = PSMPC("MlpPolicy", env_id, seed=0, **tiny_kwargs)
+        assert model.learn_reward is False
+        model.learn(60)
+        model.save(tmp_path / "known")
+        monkeypatch.delitem(REWARD_SPECS, env_id)
+        with pytest.raises(ValueError, match="No reward function for env 'PointForLoadTest-v0'.*register_reward"):
+            PSMPC.load(tmp_path / "known")
+        # Trained learning the reward; loaded where a reward is registered: still the learned-reward head.
+        with pytest.warns(UserWarning, match="LEARN the reward"):
+            learned = PSMPC("MlpPolicy", env_id, seed=0, **tiny_kwargs)
+        learned.learn(60)
+        learned.save(tmp_path / "learned")
+        register_reward(env_id, point_reward)
+        loaded = PSMPC.load(tmp_path / "learned")
+        assert loaded.policy.learn_reward
+        obs = np.array([0.5, -0.2], dtype=np.float32)
+        np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], learned.predict(obs, deterministic=True)[0])
+    finally:
+        REWARD_SPECS.pop(env_id, None)
+        gym.registry.pop(env_id, None)

@@ -101,7 +101,7 @@ def test_distillation_trains_actor_inside_learn(distilled) -> None:
     # learning_starts=50 random steps and a fit; the rest of episode 1 (to step 200) is MPC, 200-400 the actor,
     # then refit + distil at 400, 400-600 MPC, 600-650 the actor. Each distillation labelled 8 more states.
     assert model._n_updates == 2
-    assert len(np.concatenate([c.states for c in model._distill_chunks])) == 8 * 2
+    assert len(np.concatenate([c.states for c in model.replay_buffer.label_chunks])) == 8 * 2
     assert model._actor_episodes_left.tolist() == [1]  # in an actor episode now
     env = gym.make("Pendulum-v1")
     model.act_with = "actor"
@@ -159,14 +159,14 @@ def test_executed_plus_member_labels_both_sources(tiny_kwargs) -> None:
     distill_kwargs = dict(distill=True, relabel="executed+member", label_states_per_iter=4, actor_epochs=2)
     model = PSMPC("MlpPolicy", "Pendulum-v1", seed=4, **distill_kwargs, **tiny_kwargs)
     model.learn(650)  # 50 random steps, then MPC / actor episodes of 200 steps
-    sizes = [len(c.states) for c in model._distill_chunks]
+    sizes = [len(c.states) for c in model.replay_buffer.label_chunks]
     executed = [i for i, n in enumerate(sizes) if n == 1]  # one executed planner action per step (n_envs=1)
     labelled = [i for i, n in enumerate(sizes) if n == 4]  # label_states_per_iter per actor fit
     assert len(executed) >= 200 and len(labelled) >= 2 and len(executed) + len(labelled) == len(sizes)
     data = model.replay_buffer.all_transitions()
     pairs = {(tuple(o), tuple(a)) for o, a in zip(data.obs.round(5), data.actions.round(5))}
     for i in executed[:50]:  # each executed label is the action stored for that state
-        state, label = model._distill_chunks[i].states[0], model._distill_chunks[i].labels[0]
+        state, label = model.replay_buffer.label_chunks[i].states[0], model.replay_buffer.label_chunks[i].labels[0]
         assert (tuple(state.round(5)), tuple(label.round(5))) in pairs
     with pytest.raises(ValueError, match="relabel"):
         PSMPC("MlpPolicy", "Pendulum-v1", distill=True, relabel="executed+bogus")
@@ -180,8 +180,8 @@ def test_label_max_age_keeps_only_recent_labels(tiny_kwargs) -> None:
     assert model._actor_fits >= 3
     # What is held now: the chunks kept at the last fit (all made just before it) plus the executed labels of the
     # MPC episode since, all tagged with the last fit's index or later.
-    assert min(c.made_at for c in model._distill_chunks) >= model._actor_fits - 1
-    kept = sum(len(c.states) for c in model._distill_chunks if c.made_at == model._actor_fits - 1)
+    assert min(c.made_at for c in model.replay_buffer.label_chunks) >= model._actor_fits - 1
+    kept = sum(len(c.states) for c in model.replay_buffer.label_chunks if c.made_at == model._actor_fits - 1)
     assert kept == 200 + 4  # one MPC episode's executed actions and this fit's relabelled states
     with pytest.raises(ValueError, match="label_max_age"):
         PSMPC("MlpPolicy", "Pendulum-v1", distill=True, label_max_age=0)
@@ -194,11 +194,11 @@ def test_label_from_actor_labels_the_states_the_actor_visited(tiny_kwargs) -> No
     def relabelled_and_actor_states(label_from: str) -> tuple[list[tuple], set[tuple]]:
         model = PSMPC("MlpPolicy", "Pendulum-v1", seed=4, label_from=label_from, **distill_kwargs, **tiny_kwargs)
         model.learn(850)  # 50 random steps, then MPC / actor episode pairs of 200 steps: fits at 400 and 800
-        planner = {tuple(c.states[0].round(5)) for c in model._distill_chunks if len(c.states) == 1}
+        planner = {tuple(c.states[0].round(5)) for c in model.replay_buffer.label_chunks if len(c.states) == 1}
         obs = model.replay_buffer.all_transitions().obs.round(5)
         actor = {tuple(o) for o in obs[model.learning_starts :]} - planner
         # The first fit (made_at 0) follows the random phase: no actor episode yet, its states come from the buffer.
-        after_actor = [c for c in model._distill_chunks if len(c.states) == 4 and c.made_at >= 1]
+        after_actor = [c for c in model.replay_buffer.label_chunks if len(c.states) == 4 and c.made_at >= 1]
         relabelled = [tuple(s) for c in after_actor for s in c.states.round(5)]
         return relabelled, actor
 
@@ -318,3 +318,23 @@ def test_actor_eval_callback_logs_actor_return(tmp_path) -> None:
     model.learn(420, callback=callback)
     assert [steps for steps, _ in callback.actor_results] == [210, 420]
     assert all(np.isfinite(mean) for _, mean in callback.actor_results)
+
+
+def test_a_saved_replay_buffer_resumes_distillation_with_every_label(distilled, tmp_path) -> None:
+    model = distilled
+    model.save(tmp_path / "model")
+    model.save_replay_buffer(tmp_path / "buffer")
+    loaded = PSMPC.load(tmp_path / "model", env="Pendulum-v1")
+    assert loaded.replay_buffer.label_chunks == [] and loaded._actor_episodes_left.tolist() == [1]
+    loaded.load_replay_buffer(tmp_path / "buffer")
+    saved_chunks = model.replay_buffer.label_chunks
+    assert [c.made_at for c in loaded.replay_buffer.label_chunks] == [c.made_at for c in saved_chunks]
+    for got, want in zip(loaded.replay_buffer.label_chunks, saved_chunks):
+        np.testing.assert_array_equal(got.states, want.states)
+        np.testing.assert_array_equal(got.labels, want.labels)
+    assert loaded._actor_fits == model._actor_fits
+    # The reset env starts a new episode, still an actor one (the alternation was saved); when it ends the
+    # iteration is complete, and the next actor fit adds 8 labels to the 16 of before the save.
+    loaded.learn(201, reset_num_timesteps=False)
+    assert loaded._actor_fits == model._actor_fits + 1
+    assert sum(len(c.states) for c in loaded.replay_buffer.label_chunks) == 8 * 3

@@ -294,3 +294,64 @@ def test_psmpc_on_our_arm_env_uses_exact_fk_reward(tiny_kwargs) -> None:
     assert model.policy.reward_fn is arm_reward and not model.policy.learn_reward
     model.learn(160)
     assert model.replay_buffer.num_transitions() == 160 and model._n_updates == 2
+
+
+def test_learning_rate_schedule_is_followed_by_each_refit_and_logged(tiny_kwargs, monkeypatch) -> None:
+    from stable_baselines3.common.logger import KVWriter, Logger
+
+    from sb3_psmpc.dynamics import ProbabilisticEnsemble
+
+    rates: list[float] = []
+    fit = ProbabilisticEnsemble.fit
+
+    def spy(self, *args, **kwargs):
+        rates.append(kwargs["learning_rate"])
+        return fit(self, *args, **kwargs)
+
+    class Capture(KVWriter):
+        def __init__(self) -> None:
+            self.logged: list[float] = []
+
+        def write(self, key_values, key_excluded, step=0) -> None:
+            if "train/learning_rate" in key_values:
+                self.logged.append(key_values["train/learning_rate"])
+
+    monkeypatch.setattr(ProbabilisticEnsemble, "fit", spy)
+    model = PSMPC(
+        "MlpPolicy", PointEnv(), seed=0, learning_rate=lambda progress: 1e-3 * progress, reward_fn=point_reward, **tiny_kwargs
+    )
+    capture = Capture()
+    model.set_logger(Logger(folder=None, output_formats=[capture]))
+    model.learn(200)
+    assert len(rates) >= 3
+    # Progress falls with the env steps, so a linear schedule gives a strictly falling rate, below the start.
+    assert all(later < earlier for earlier, later in zip(rates, rates[1:])), rates
+    assert rates[0] < 1e-3
+    assert capture.logged == rates
+
+
+def test_under_vecnormalize_predict_and_eval_callback_plan_on_raw_observations(tiny_kwargs) -> None:
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    env = VecNormalize(make_vec_env("Pendulum-v1", n_envs=1, seed=0))
+    model = PSMPC("MlpPolicy", env, seed=0, **tiny_kwargs)
+    seen: list[np.ndarray] = []
+    plan = model.policy.plan
+
+    def spy(obs, *args, **kwargs):
+        seen.append(np.array(obs))
+        return plan(obs, *args, **kwargs)
+
+    model.policy.plan = spy  # type: ignore[method-assign]
+    # SB3's usual set-up for SAC: the eval env normalises with the training env's statistics (synced each eval).
+    eval_env = VecNormalize(make_vec_env("Pendulum-v1", n_envs=1, seed=1), training=False, norm_reward=False)
+    model.learn(150, callback=EvalCallback(eval_env, eval_freq=150, n_eval_episodes=1, verbose=0))
+    assert len(seen) > 200  # the learn steps after learning_starts and a 200-step evaluation episode
+    # Pendulum's cos and sin are within [-1, 1] raw; normalised with these statistics they are not.
+    assert max(float(np.abs(s[:, :2]).max()) for s in seen) <= 1.0 + 1e-5
+    raw = np.array([[0.6, -0.8, 1.5]], dtype=np.float32)
+    normalised = env.normalize_obs(raw)
+    assert np.abs(normalised[:, :2]).max() > 1.0 + 1e-3  # the check above could fail
+    from_env, _ = model.predict(normalised, deterministic=True)
+    from_raw, _ = model.policy.predict(raw, deterministic=True)
+    np.testing.assert_allclose(from_env, from_raw, atol=1e-6)
