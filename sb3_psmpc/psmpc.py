@@ -764,6 +764,18 @@ class PSMPC(BaseAlgorithm):
         buffer = load_from_pkl(path, self.verbose)
         if not isinstance(buffer, TransitionBuffer):
             raise ValueError(f"{path} does not hold a TransitionBuffer (got {type(buffer).__name__})")
+        mismatched = [
+            f"{what} {theirs} (this model: {ours})"
+            for what, theirs, ours in (
+                ("observation space", buffer.observation_space, self.observation_space),
+                ("action space", buffer.action_space, self.action_space),
+                ("n_envs", buffer.n_envs, self.n_envs),
+            )
+            if theirs != ours
+        ]
+        if mismatched:
+            # Caught now: the first refit would fail on a reshape, or fit a model of another env.
+            raise ValueError(f"The replay buffer in {path} does not fit this model: it has {', '.join(mismatched)}")
         self.replay_buffer = buffer
 
     @classmethod

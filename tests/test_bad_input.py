@@ -255,3 +255,19 @@ def test_the_reward_choice_is_saved_so_a_load_fits_the_weights(tiny_kwargs, tmp_
     finally:
         REWARD_SPECS.pop(env_id, None)
         gym.registry.pop(env_id, None)
+
+
+def test_a_replay_buffer_of_another_env_or_n_envs_is_refused(tiny_kwargs, tmp_path) -> None:
+    from stable_baselines3.common.env_util import make_vec_env
+
+    pendulum = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, **tiny_kwargs)
+    pendulum.learn(60)
+    pendulum.save_replay_buffer(tmp_path / "buffer")
+    with pytest.raises(ValueError, match=r"does not fit this model: it has observation space Box"):
+        PSMPC("MlpPolicy", "MountainCarContinuous-v0", **tiny_kwargs).load_replay_buffer(tmp_path / "buffer")
+    two_envs = PSMPC("MlpPolicy", make_vec_env("Pendulum-v1", n_envs=2), **tiny_kwargs)
+    with pytest.raises(ValueError, match=r"n_envs 1 \(this model: 2\)"):
+        two_envs.load_replay_buffer(tmp_path / "buffer")
+    same = PSMPC("MlpPolicy", "Pendulum-v1", **tiny_kwargs)
+    same.load_replay_buffer(tmp_path / "buffer")
+    assert same.replay_buffer.num_transitions() == 60
