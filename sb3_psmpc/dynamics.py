@@ -58,7 +58,7 @@ class FitReport:
 
 @dataclass
 class PlanningWeights:
-    """Weights prepared for fast rollouts: input normaliser folded into layer 0, members already selected.
+    """Weights prepared for fast rollouts: input normaliser folded into layer 0 (fp32), members already selected.
 
     ``weights[i]`` has shape ``(G, in, out)`` and ``biases[i]`` ``(G, 1, out)``, where ``G`` is the number of
     row groups of the rollout (one per member in ensemble modes, one per env in Thompson mode).
@@ -74,6 +74,13 @@ class PlanningWeights:
     #: input shape: a rollout makes one call per horizon step on the same shape, so allocating (and
     #: page-faulting) them once is enough.
     workspace: dict[tuple[object, ...], list[th.Tensor]] = field(default_factory=dict, repr=False)
+    #: Set for weights in a low-precision dtype, where layer 0 is not folded: the raw inputs are standardised
+    #: in fp32 first, because rounding a raw input to bf16 can wipe out its spread (bf16's spacing at 5.0 is
+    #: 0.03, three standard deviations of an input with std 0.01).
+    input_mean: th.Tensor | None = None
+    input_inv_std: th.Tensor | None = None
+    #: The model predicts no variance (fitted by MSE, Eq. 2): rollouts follow the mean, with no sampled noise.
+    deterministic: bool = False
     #: ``exp`` of the two soft bounds, for :meth:`ProbabilisticEnsemble.rollout_mean_std`'s closed form.
     min_var: th.Tensor = field(init=False, repr=False)
     max_var: th.Tensor = field(init=False, repr=False)
@@ -102,6 +109,7 @@ class ProbabilisticEnsemble(nn.Module):
     target_mean: th.Tensor
     target_std: th.Tensor
     fitted: th.Tensor
+    learns_variance: th.Tensor
 
     def __init__(
         self,
@@ -150,11 +158,13 @@ class ProbabilisticEnsemble(nn.Module):
         self.register_buffer("target_mean", th.zeros(1, self.out_dim))
         self.register_buffer("target_std", th.ones(1, self.out_dim))
         self.register_buffer("fitted", th.zeros((), dtype=th.bool))
+        # False after an MSE fit (Eq. 2): the log-variance columns got no gradient, so there is no variance to use.
+        self.register_buffer("learns_variance", th.ones((), dtype=th.bool))
 
     def _load_from_state_dict(self, state_dict: dict[str, Any], prefix: str, *args: Any, **kwargs: Any) -> None:
         # Saves made before the target normaliser existed trained on raw targets: mean 0 / std 1 is exactly that
         # model, so they load unchanged instead of failing as "corrupt" (every other key stays required).
-        for name, value in (("target_mean", 0.0), ("target_std", 1.0)):
+        for name, value in (("target_mean", 0.0), ("target_std", 1.0), ("learns_variance", True)):
             state_dict.setdefault(prefix + name, th.full_like(getattr(self, name), value))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
@@ -204,25 +214,27 @@ class ProbabilisticEnsemble(nn.Module):
         """
         mean, logvar = self.predict(obs, action)
         epistemic = mean.std(dim=0, unbiased=False) if self.ensemble_size > 1 else th.zeros_like(mean[0])
-        aleatoric = th.exp(0.5 * logvar).mean(dim=0)
+        aleatoric = th.exp(0.5 * logvar).mean(dim=0) if self.learns_variance else th.zeros_like(mean[0])
         return epistemic, aleatoric
 
     def planning_weights(self, member_index: th.Tensor, dtype: th.dtype = th.float32) -> PlanningWeights:
         """Weights for rollouts, one group per entry of ``member_index`` (shape ``(G,)``).
 
-        The input normaliser is folded into the first layer, which is exact:
-        ``((x - m) / s) W + b = x (W / s^T) + (b - (m / s) W)``; the target normaliser into the head: the mean
+        In fp32 the input normaliser is folded into the first layer, which is exact:
+        ``((x - m) / s) W + b = x (W / s^T) + (b - (m / s) W)``; in a lower precision it is applied in fp32 before
+        the cast (see :attr:`PlanningWeights.input_mean`). The target normaliser is folded into the head: the mean
         columns are scaled by ``s_t`` and shifted by ``m_t``, and ``2 log s_t`` is added to the log-variance
         columns' bias and to both soft bounds, which shifts the bounded log-variance by exactly ``2 log s_t``.
         """
         with th.no_grad():
             w0 = self.weights[0][member_index]
             b0 = self.biases[0][member_index]
-            inv_std = (1.0 / self.input_std).reshape(1, -1, 1)
-            folded_w0 = w0 * inv_std
-            folded_b0 = b0 - th.matmul((self.input_mean / self.input_std).unsqueeze(0), w0)
-            weights = [folded_w0] + [w[member_index] for w in list(self.weights)[1:]]
-            biases = [folded_b0] + [b[member_index] for b in list(self.biases)[1:]]
+            fold_inputs = dtype == th.float32
+            if fold_inputs:  # b0 first: it needs the unfolded w0
+                b0 = b0 - th.matmul((self.input_mean / self.input_std).unsqueeze(0), w0)
+                w0 = w0 * (1.0 / self.input_std).reshape(1, -1, 1)
+            weights = [w0] + [w[member_index] for w in list(self.weights)[1:]]
+            biases = [b0] + [b[member_index] for b in list(self.biases)[1:]]
             scale, shift = self.target_std, self.target_mean
             log_var_shift = 2.0 * th.log(scale)
             head_w, head_b = weights[-1], biases[-1]
@@ -239,14 +251,24 @@ class ProbabilisticEnsemble(nn.Module):
                 max_logvar=(self.max_logvar + log_var_shift).detach().clone(),
                 activation=self.activation,
                 dtype=dtype,
+                input_mean=None if fold_inputs else self.input_mean.detach().clone(),
+                input_inv_std=None if fold_inputs else (1.0 / self.input_std).detach(),
+                deterministic=not bool(self.learns_variance),
             )
 
     def _prepared_forward(self, pw: PlanningWeights, raw_inputs: th.Tensor, head_out: th.Tensor | None) -> th.Tensor:
         """The MLP on raw ``(G, R, in)`` rows with prepared weights: hidden layers into ``pw.workspace`` buffers,
         activated in place; the head into ``head_out`` (a fresh tensor when ``None``)."""
         act = _ACTIVATIONS_INPLACE[pw.activation]
-        hidden = raw_inputs.to(pw.dtype)
-        groups, rows = hidden.shape[0], hidden.shape[1]
+        groups, rows = raw_inputs.shape[0], raw_inputs.shape[1]
+        if pw.input_mean is not None and pw.input_inv_std is not None:
+            width = [raw_inputs.shape[-1]]
+            (standardised,) = self._workspace(pw, "inputs", groups, rows, width, th.float32)
+            (hidden,) = self._workspace(pw, "inputs_low", groups, rows, width, pw.dtype)
+            th.sub(raw_inputs, pw.input_mean, out=standardised).mul_(pw.input_inv_std)
+            hidden.copy_(standardised)
+        else:
+            hidden = raw_inputs.to(pw.dtype)
         n_layers = len(pw.weights)
         buffers = self._workspace(pw, "hidden", groups, rows, [w.shape[-1] for w in pw.weights[:-1]], pw.dtype)
         for i, (weight, bias) in enumerate(zip(pw.weights, pw.biases)):
@@ -478,6 +500,7 @@ class ProbabilisticEnsemble(nn.Module):
             if key.startswith(("weights.", "biases.")):
                 state[key].copy_(best_state[key])
         self.fitted.fill_(True)
+        self.learns_variance.fill_(loss_type != "mse")
 
         with th.no_grad():
             # Reported in raw units (the standardised ones are only for training and early stopping).
@@ -487,7 +510,7 @@ class ProbabilisticEnsemble(nn.Module):
             mse = float(sq_err.mean())
             nll = float((self._nll_terms(logvar, sq_err) + 0.5 * math.log(2 * math.pi)).mean())
             epistemic = float(mean.std(dim=0, unbiased=False).mean()) if self.ensemble_size > 1 else 0.0
-            aleatoric = float(th.exp(0.5 * logvar).mean())
+            aleatoric = float(th.exp(0.5 * logvar).mean()) if loss_type != "mse" else 0.0
         return FitReport(
             train_loss=epoch_losses[-1] if epoch_losses else float("nan"),
             holdout_mse=mse,

@@ -211,10 +211,11 @@ class TrajectoryEvaluator:
                 mean, std = ens.rollout_mean_std(pw, model_in)
                 # (G, rows predicted, 1, out): broadcast over the copies that were not predicted.
                 mean, std = mean.unsqueeze(2).expand(*grouped[:3], -1), std.unsqueeze(2)
-                th.randn(noise.shape, generator=generator, device=device, out=noise)
-                # next = state + mean + std * noise
+                # next = state + mean + std * noise (a model fitted by MSE has no variance: the mean alone)
                 th.add(state.view(grouped), mean[..., :obs_dim], out=next_state.view(grouped))
-                next_state.view(grouped).addcmul_(std[..., :obs_dim], noise.view(grouped))
+                if not pw.deterministic:
+                    th.randn(noise.shape, generator=generator, device=device, out=noise)
+                    next_state.view(grouped).addcmul_(std[..., :obs_dim], noise.view(grouped))
             if self.frozen_dims is not None:
                 next_state[..., self.frozen_dims] = state[..., self.frozen_dims]
             flat_obs, flat_next = state.view(rows, obs_dim), next_state.view(rows, obs_dim)
@@ -284,8 +285,10 @@ def _with_proposals(samples: th.Tensor, proposals: th.Tensor | None, low: th.Ten
 class CEMOptimizer:
     """Cross-entropy method over action sequences (Algorithm 1), PETS-style.
 
-    Samples from a Gaussian truncated at two standard deviations, made feasible by the bounds; refits the
-    Gaussian to the elites with smoothing ``alpha``; returns the mean of the last iteration's elites.
+    Samples from a Gaussian whose noise is clipped at two standard deviations (clipped, not truncated as in PETS:
+    about 4.6% of the samples sit on the +-2 sigma edges), made feasible by the bounds; refits the Gaussian to the
+    elites with smoothing ``alpha``; returns the mean of the last iteration's elites (unsmoothed: PETS returns the
+    smoothed mean).
 
     :param population_size: candidates per iteration ``n``
     :param num_elites: elites refitted each iteration
@@ -360,6 +363,9 @@ def colored_noise(
     ``beta=2`` red (Brownian-like) noise (iCEM, Pinneri et al. 2020, Sec. 3.1).
     """
     *lead, act_dim = shape
+    if horizon == 1:
+        # One time step has no spectrum, and its sample std (the normaliser below) would be NaN.
+        return th.randn(*lead, 1, act_dim, generator=generator, device=device)
     freqs = th.fft.rfftfreq(horizon, device=device)
     freqs[0] = 1.0 / horizon  # the DC term gets the lowest non-zero frequency's weight instead of infinity
     scale = freqs ** (-beta / 2.0)

@@ -397,6 +397,8 @@ class PSMPC(BaseAlgorithm):
         saved_alternation = getattr(self, "_actor_episodes_left", None)  # set by load: resume where it was
         if saved_alternation is None or len(saved_alternation) != n_envs:
             self._actor_episodes_left = np.zeros(n_envs, dtype=np.int64)
+        # Whether the planner acted in each env's current episode: one of random actions only is no MPC episode.
+        self._planned_in_episode = np.zeros(n_envs, dtype=bool)
         self.policy = self.policy_class(self.observation_space, self.action_space, self.lr_schedule, **policy_kwargs)
         self.policy = self.policy.to(self.device)
 
@@ -427,6 +429,8 @@ class PSMPC(BaseAlgorithm):
             self._plan_state = self.policy.initial_state(self.env.num_envs)
         if len(self._actor_episodes_left) != self.env.num_envs:
             self._actor_episodes_left = np.zeros(self.env.num_envs, dtype=np.int64)
+        if len(self._planned_in_episode) != self.env.num_envs:
+            self._planned_in_episode = np.zeros(self.env.num_envs, dtype=bool)
         self._check_finite(self._current_obs(), "the env reset")
         callback.on_rollout_start()
         while self.num_timesteps < total_timesteps:
@@ -485,6 +489,7 @@ class PSMPC(BaseAlgorithm):
             for part, new_part in zip(self._plan_state, new_state):
                 part[planning] = new_part
             actions[planning] = planned
+            self._planned_in_episode[planning] = True
             if self.distill and self.relabel.startswith("executed"):
                 self._add_labels(obs[planning], planned)
         if (~planning).any():
@@ -542,11 +547,15 @@ class PSMPC(BaseAlgorithm):
             self._last_original_obs = new_obs_raw
         self._last_episode_starts = dones
         if self.distill:
-            # Alternate per env: one MPC episode, then actor_episodes_per_iter actor episodes (Algorithm 2).
+            # Alternate per env: one MPC episode, then actor_episodes_per_iter actor episodes (Algorithm 2). An
+            # episode of random actions only (before the first fit) is not the MPC one: the actor comes after MPC.
             for i in np.flatnonzero(dones):
-                if self.num_timesteps >= self.learning_starts:
-                    left = self._actor_episodes_left[i]
-                    self._actor_episodes_left[i] = self.actor_episodes_per_iter if left == 0 else left - 1
+                left = self._actor_episodes_left[i]
+                if left > 0:
+                    self._actor_episodes_left[i] = left - 1
+                elif self._planned_in_episode[i]:
+                    self._actor_episodes_left[i] = self.actor_episodes_per_iter
+        self._planned_in_episode[np.asarray(dones, dtype=bool)] = False
         n_done = int(np.sum(dones))
         if n_done:
             self._episode_num += n_done
@@ -744,6 +753,7 @@ class PSMPC(BaseAlgorithm):
             *super()._excluded_save_params(),
             "replay_buffer",
             "_plan_state",
+            "_planned_in_episode",
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:

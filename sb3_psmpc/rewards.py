@@ -132,6 +132,8 @@ def half_cheetah_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) 
 
 
 def hopper_termination(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+    # The env's |state| < 100 test is on the raw state; the observation clips the velocities to +-10, so that part
+    # cannot fire here (nor, with realistic dynamics, in the env).
     z, angle = next_obs[:, 0], next_obs[:, 1]
     state_ok = ((next_obs[:, 1:] > -100.0) & (next_obs[:, 1:] < 100.0)).all(dim=-1)
     healthy = state_ok & (z > 0.7) & (angle > -0.2) & (angle < 0.2)

@@ -338,3 +338,21 @@ def test_a_saved_replay_buffer_resumes_distillation_with_every_label(distilled, 
     loaded.learn(201, reset_num_timesteps=False)
     assert loaded._actor_fits == model._actor_fits + 1
     assert sum(len(c.states) for c in loaded.replay_buffer.label_chunks) == 8 * 3
+
+
+def test_an_episode_of_random_actions_is_not_the_mpc_episode() -> None:
+    """Algorithm 2 runs fit, MPC episode, actor episode, fit. With learning_starts at an episode's end, the random
+    episode before the first fit must not count as the MPC one (which put the actor first, untrained)."""
+    kwargs = {**TINY, "learning_starts": 200}
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, distill=True, relabel="executed", actor_epochs=1, **kwargs)
+    planned_at: list[int] = []
+    plan = model.policy.plan
+
+    def spy(*args, **kwargs):
+        planned_at.append(model.num_timesteps)
+        return plan(*args, **kwargs)
+
+    model.policy.plan = spy  # type: ignore[method-assign]
+    model.learn(600)
+    # Steps 0-199 random, 200-399 the planner (MPC), 400-599 the actor.
+    assert planned_at == list(range(200, 400))

@@ -71,6 +71,21 @@ def test_rollout_mean_std_is_the_bounded_logvar_in_closed_form() -> None:
         assert mean2.data_ptr() == mean.data_ptr() and std2.data_ptr() == std.data_ptr()
 
 
+def test_bf16_planning_standardises_inputs_before_rounding_them() -> None:
+    """An input far from 0 with a small spread (5 +- 0.01): rounded raw to bf16 (spacing 0.03 at 5), its spread is
+    gone; standardised in fp32 first, bf16 predicts it to bf16's usual relative precision."""
+    th.manual_seed(0)
+    ens = ProbabilisticEnsemble(2, 1, ensemble_size=2, hidden_sizes=(32, 32))
+    rng = np.random.default_rng(0)
+    obs, act = rng.normal(5.0, 0.01, size=(500, 2)), rng.normal(size=(500, 1))
+    ens.fit_normalizer(obs, act)
+    inputs = th.as_tensor(np.concatenate([obs, act], axis=1), dtype=th.float32)[None].expand(2, -1, -1)
+    mean32, _ = ens.rollout_step(ens.planning_weights(th.arange(2), th.float32), inputs)
+    mean16, _ = ens.rollout_step(ens.planning_weights(th.arange(2), th.bfloat16), inputs)
+    spread = float(mean32.std(dim=1).mean())
+    assert float((mean16 - mean32).pow(2).mean().sqrt()) < 0.05 * spread
+
+
 def test_folded_target_normalizer_is_exact() -> None:
     th.manual_seed(0)
     ens = ProbabilisticEnsemble(3, 2, ensemble_size=3, hidden_sizes=(16,), learn_reward=True)
@@ -138,6 +153,20 @@ def test_fit_learns_linear_dynamics_and_noise(loss_type: str) -> None:
     if loss_type == "nll":
         # Aleatoric: the predicted std approaches the true noise std (Eq. 4-5 fit the variance).
         assert 0.5 * noise < report.aleatoric_std < 2.0 * noise
+    else:
+        # Eq. 2 fits no variance: none is reported, and rollouts follow the mean (no untrained noise added).
+        assert report.aleatoric_std == 0.0
+    assert bool(ens.learns_variance) == (loss_type == "nll")
+    from sb3_psmpc.planning import TrajectoryEvaluator
+
+    evaluator = TrajectoryEvaluator(ens, lambda o, a, n: -(n**2).sum(-1), num_particles=3, propagation="tsinf")
+    start, plans = th.zeros(1, 2), th.rand(1, 4, 5, 1, generator=th.Generator().manual_seed(0)) * 2 - 1
+    with th.inference_mode():
+        first, second = (evaluator.evaluate(start, plans, generator=th.Generator().manual_seed(s)) for s in (1, 2))
+    assert th.equal(first, second) == (loss_type == "mse")
+    reloaded = ProbabilisticEnsemble(2, 1, ensemble_size=3, hidden_sizes=(64, 64))
+    reloaded.load_state_dict(ens.state_dict())
+    assert bool(reloaded.learns_variance) == (loss_type == "nll")
 
 
 def test_epistemic_uncertainty_grows_away_from_data() -> None:

@@ -88,6 +88,18 @@ def test_colored_noise_is_time_correlated() -> None:
     assert lag1(red) > 0.7
 
 
+def test_icem_searches_at_horizon_one() -> None:
+    """One time step has no spectrum: the noise is white there, never NaN (which scored every sample -1e10)."""
+    noise = colored_noise(2.5, (50, 2), 1, th.Generator().manual_seed(0))
+    assert noise.shape == (50, 1, 2) and bool(noise.isfinite().all())
+    target = th.tensor([[0.4, -0.7]])
+    result = ICEMOptimizer(100, 10, 4).optimize(
+        quadratic_objective(target), th.zeros(1, 1, 2), LOW, HIGH, generator=th.Generator().manual_seed(1)
+    )
+    assert float((result.solution - target).abs().max()) < 0.1
+    assert bool(result.next_mean.isfinite().all())
+
+
 def constant_ensemble(members: int = 2, step: float = 1.0) -> ProbabilisticEnsemble:
     """Every member predicts delta = (step, 0) with (almost) no noise, whatever the input."""
     ens = ProbabilisticEnsemble(2, 1, ensemble_size=members, hidden_sizes=(4,))
