@@ -14,8 +14,19 @@ from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback,
 from stable_baselines3.common.env_checker import check_env
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.logger import KVWriter, Logger
 
 from sb3_psmpc import MPC, PSMPC, load_hyperparams
+
+
+class CaptureLog(KVWriter):
+    """Keeps every logger dump (key -> value) in memory."""
+
+    def __init__(self) -> None:
+        self.dumps: list[dict] = []
+
+    def write(self, key_values, key_excluded, step=0) -> None:
+        self.dumps.append(dict(key_values))
 
 
 class HookRecorder(BaseCallback):
@@ -61,10 +72,25 @@ def test_learn_pendulum_smoke_logs_and_hooks(tiny_kwargs, tmp_path) -> None:
     # learning_starts=50 then a refit after each of the episodes that ended at 200 and 400 steps.
     assert model._n_updates == 3
     assert model.replay_buffer.num_transitions() == 450
-    logged = model.logger.name_to_value
-    assert "train/holdout_mse" in logged or model._n_updates > 0
     events = [f for _, _, files in os.walk(tmp_path) for f in files if f.startswith("events.out.tfevents")]
     assert events, "TensorBoard events were written"
+
+
+def test_each_refit_logs_the_model_fit(tiny_kwargs) -> None:
+    capture = CaptureLog()
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, **tiny_kwargs)
+    model.set_logger(Logger(folder=None, output_formats=[capture]))
+    model.learn(450)
+    fits = [values for values in capture.dumps if "train/holdout_mse" in values]
+    # Fits at steps 50, 201 and 401; the logger dumps at episode ends (200, 400), as SB3's off-policy algorithms
+    # do, so the third is written at the next one, after this budget.
+    assert model._n_updates == 3 and len(fits) == 2
+    for values in fits:
+        assert 0 <= values["train/members_kept_previous"] <= model.ensemble_size
+        assert values["train/model_epochs"] <= model.model_epochs and np.isfinite(values["train/holdout_nll"])
+    # The first fit starts from random weights: every member improves on them.
+    assert fits[0]["train/members_kept_previous"] == 0
+    assert any("rollout/ep_rew_mean" in values for values in capture.dumps)
 
 
 def test_on_step_false_stops_training(tiny_kwargs) -> None:
@@ -297,8 +323,6 @@ def test_psmpc_on_our_arm_env_uses_exact_fk_reward(tiny_kwargs) -> None:
 
 
 def test_learning_rate_schedule_is_followed_by_each_refit_and_logged(tiny_kwargs, monkeypatch) -> None:
-    from stable_baselines3.common.logger import KVWriter, Logger
-
     from sb3_psmpc.dynamics import ProbabilisticEnsemble
 
     rates: list[float] = []
@@ -308,26 +332,18 @@ def test_learning_rate_schedule_is_followed_by_each_refit_and_logged(tiny_kwargs
         rates.append(kwargs["learning_rate"])
         return fit(self, *args, **kwargs)
 
-    class Capture(KVWriter):
-        def __init__(self) -> None:
-            self.logged: list[float] = []
-
-        def write(self, key_values, key_excluded, step=0) -> None:
-            if "train/learning_rate" in key_values:
-                self.logged.append(key_values["train/learning_rate"])
-
     monkeypatch.setattr(ProbabilisticEnsemble, "fit", spy)
     model = PSMPC(
         "MlpPolicy", PointEnv(), seed=0, learning_rate=lambda progress: 1e-3 * progress, reward_fn=point_reward, **tiny_kwargs
     )
-    capture = Capture()
+    capture = CaptureLog()
     model.set_logger(Logger(folder=None, output_formats=[capture]))
     model.learn(200)
     assert len(rates) >= 3
     # Progress falls with the env steps, so a linear schedule gives a strictly falling rate, below the start.
     assert all(later < earlier for earlier, later in zip(rates, rates[1:])), rates
     assert rates[0] < 1e-3
-    assert capture.logged == rates
+    assert [values["train/learning_rate"] for values in capture.dumps if "train/learning_rate" in values] == rates
 
 
 def test_under_vecnormalize_predict_and_eval_callback_plan_on_raw_observations(tiny_kwargs) -> None:
