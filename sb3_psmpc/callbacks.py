@@ -32,19 +32,23 @@ class ActorEvalCallback(EvalCallback):
             if model.get_vec_normalize_env() is not None:
                 # What the parent does before its own evaluation: the eval env normalises with the training stats.
                 sync_envs_normalization(self.training_env, self.eval_env)
-            # Through the model, not model.actor: PSMPC.predict un-normalises a VecNormalize-d observation first.
-            acting_with = model.act_with
-            model.act_with = "actor"
+            # A PSMPC is evaluated through its own predict, which un-normalises a VecNormalize-d observation before
+            # the actor sees it; any other model with an actor (SB3's SAC) through that actor, as before.
+            switch = hasattr(model, "act_with")
+            acting_with = model.act_with if switch else None
+            if switch:
+                model.act_with = "actor"
             try:
                 returns, _ = evaluate_policy(
-                    model,
+                    model if switch else model.actor,
                     self.eval_env,
                     n_eval_episodes=self.n_eval_episodes,
                     deterministic=self.deterministic,
                     return_episode_rewards=True,
                 )
             finally:
-                model.act_with = acting_with
+                if switch:
+                    model.act_with = acting_with
             mean = float(np.mean(returns))
             self.actor_results.append((self.num_timesteps, mean))
             # Recorded before the parent's evaluation, whose logger.dump() then writes both.

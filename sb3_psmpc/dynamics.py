@@ -510,7 +510,7 @@ class ProbabilisticEnsemble(nn.Module):
             mse = float(sq_err.mean())
             nll = float((self._nll_terms(logvar, sq_err) + 0.5 * math.log(2 * math.pi)).mean())
             epistemic = float(mean.std(dim=0, unbiased=False).mean()) if self.ensemble_size > 1 else 0.0
-            aleatoric = float(th.exp(0.5 * logvar).mean()) if loss_type != "mse" else 0.0
+            aleatoric = float(th.exp(0.5 * logvar).mean()) if self.learns_variance else 0.0
         return FitReport(
             train_loss=epoch_losses[-1] if epoch_losses else float("nan"),
             holdout_mse=mse,
