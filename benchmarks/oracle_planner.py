@@ -55,6 +55,7 @@ class SimulatorPlanner:
         self.spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
         self.frame_skip = self.env.frame_skip
         self.mean: th.Tensor | None = None
+        self.kept: th.Tensor | None = None  # iCEM's elites carried from one call to the next, as PSMPC does
         self.generator = th.Generator().manual_seed(0)
 
     def _observations(self, states: np.ndarray) -> np.ndarray:
@@ -93,11 +94,11 @@ class SimulatorPlanner:
     def predict(self, obs, state=None, episode_start=None, deterministic=True):  # type: ignore[no-untyped-def]
         planner = self.planner
         if self.mean is None or (episode_start is not None and bool(episode_start[0])):
-            self.mean = planner.initial_mean(1)
+            self.mean, self.kept = planner.initial_mean(1), None
         result = planner.optimizer.optimize(
-            self._objective, self.mean, planner.action_low, planner.action_high, None, self.generator
+            self._objective, self.mean, planner.action_low, planner.action_high, self.kept, self.generator
         )
-        self.mean = planner.shift(result.next_mean)
+        self.mean, self.kept = planner.shift(result.next_mean), result.kept_elites
         return result.solution[0, 0].numpy(), None
 
 
@@ -111,11 +112,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--episodes", type=int, default=3)
     parser.add_argument("--seed", type=int, default=1000)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--max-episode-steps", type=int, default=None, help="cut each episode here (default: the env's)")
     args = parser.parse_args(argv)
     th.set_num_threads(args.threads)
     for config in args.configs:
         name, population, elites, iterations, horizon = config.split(":")
-        env = gym.make(args.env)
+        env = gym.make(args.env, max_episode_steps=args.max_episode_steps)
         planner = SimulatorPlanner(env, name, int(population), int(elites), int(iterations), int(horizon), args.reward)
         env.reset(seed=args.seed)
         began = time.perf_counter()

@@ -374,7 +374,15 @@ def colored_noise(
     imag = th.randn(*lead, act_dim, n_freq, generator=generator, device=device)
     spectrum = (real + 1j * imag) * scale
     signal = th.fft.irfft(spectrum, n=horizon, dim=-1)
-    signal = signal / signal.std(dim=-1, keepdim=True).clamp_min(1e-8)
+    # Divide by the process's own std, the same at every step (as the `colorednoise` package that iCEM uses does),
+    # not by each sample's std over its few steps: that ratio has heavy tails at short horizons (std 1.5 and 2.3%
+    # beyond 3 sigma for white noise over 3 steps; Cauchy-like over 2). irfft keeps only the real part of the DC
+    # term (and of the Nyquist term for an even horizon), each other frequency enters twice (Hermitian symmetry).
+    weight = th.full((n_freq,), 4.0, device=device)
+    weight[0] = 1.0
+    if horizon % 2 == 0:
+        weight[-1] = 1.0
+    signal = signal * (horizon / th.sqrt((weight * scale**2).sum()))
     return signal.transpose(-1, -2).contiguous()
 
 

@@ -88,6 +88,18 @@ def test_colored_noise_is_time_correlated() -> None:
     assert lag1(red) > 0.7
 
 
+@pytest.mark.parametrize("beta", [0.0, 2.5])
+@pytest.mark.parametrize("horizon", [2, 3, 15])
+def test_colored_noise_has_standard_normal_marginals_at_any_horizon(beta: float, horizon: int) -> None:
+    """Each step's noise is N(0, 1). Dividing each sample by its own std over a few steps (the old code) gave white
+    noise over 3 steps a std of 1.5 and 2.3% of values beyond 3 sigma (Gaussian: 0.27%); over 2 steps, worse."""
+    noise = colored_noise(beta, (40000, 2), horizon, th.Generator().manual_seed(0))
+    per_step_std = noise.std(dim=(0, 2))
+    assert float((per_step_std - 1.0).abs().max()) < 0.03
+    assert float(noise.mean().abs()) < 0.02
+    assert float((noise.abs() > 3.0).float().mean()) < 0.0045
+
+
 def test_icem_searches_at_horizon_one() -> None:
     """One time step has no spectrum: the noise is white there, never NaN (which scored every sample -1e10)."""
     noise = colored_noise(2.5, (50, 2), 1, th.Generator().manual_seed(0))
