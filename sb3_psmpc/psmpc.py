@@ -79,7 +79,9 @@ class PSMPC(BaseAlgorithm):
     :param optimizer: ``"cem"``, ``"icem"`` or ``"random"``
     :param exploration: ``"thompson"`` (PSMPC: one member per episode, Sec. IV-B) or ``"none"`` (plain MPC)
     :param learning_starts: random-action steps before the first model fit (Algorithm 2, line 1)
-    :param train_freq: refit the model after this many finished episodes (Algorithm 2, line 13)
+    :param train_freq: refit the model after this many iterations of Algorithm 2 (line 13), counted in finished
+        episodes summed over all envs: one MPC episode per iteration, plus ``actor_episodes_per_iter`` actor
+        episodes when ``distill=True``
     :param model_epochs: maximum epochs of one refit (early stopping on the holdout set may stop sooner)
     :param batch_size: minibatch size of model training
     :param learning_rate: Adam learning rate of the model
@@ -206,7 +208,8 @@ class PSMPC(BaseAlgorithm):
             # GoalEnv: the model sees the flattened Dict; the planner scores predicted achieved goals with the
             # env's own compute_reward.
             self._goal_layout = goal_layout(env.observation_space)
-            self._goal_reward_fn = GoalEnvReward(env_id, self._goal_layout, env.unwrapped.compute_reward)  # type: ignore[attr-defined]
+            compute_reward = env.unwrapped.compute_reward  # type: ignore[attr-defined]
+            self._goal_reward_fn = GoalEnvReward(env_id, self._goal_layout, compute_reward, env_spec=env.spec)
             env = FlattenObservation(env)
         elif isinstance(env, VecEnv) and is_goal_space(env.observation_space):
             raise ValueError("Pass a GoalEnv (Dict observations) as a gymnasium.Env, not a VecEnv, so PSMPC can flatten it")
@@ -810,8 +813,9 @@ class PSMPC(BaseAlgorithm):
         """
         if isinstance(env, str):
             env = maybe_make_env(env, verbose=0)
+        goal_env = None
         if isinstance(env, gym.Env) and is_goal_space(env.observation_space):
-            env = FlattenObservation(env)
+            goal_env, env = env, FlattenObservation(env)
         rewind = path.tell() if isinstance(path, io.IOBase) and path.seekable() else None
         with warnings.catch_warnings(record=True) as caught:
             warnings.filterwarnings("always", message="Could not deserialize object")
@@ -852,7 +856,18 @@ class PSMPC(BaseAlgorithm):
             )
         if rewind is not None:
             cast(io.IOBase, path).seek(rewind)
-        return super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
+        model = super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
+        if goal_env is not None and model._goal_reward_fn is not None:
+            model._goal_reward_fn.use_env(goal_env)  # the env at hand, not one made again from the saved spec
+        return model
+
+    def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
+        """SB3's ``set_env``; a GoalEnv (Dict observations) is flattened, as in the constructor and :meth:`load`."""
+        if isinstance(env, gym.Env) and is_goal_space(env.observation_space):
+            if self._goal_reward_fn is not None:
+                self._goal_reward_fn.use_env(env)
+            env = FlattenObservation(env)
+        super().set_env(env, force_reset)
 
 
 class MPC(PSMPC):

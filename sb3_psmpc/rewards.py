@@ -234,31 +234,51 @@ class GoalEnvReward:
     """Planner reward from a GoalEnv's own vectorised ``compute_reward`` on predicted achieved goals.
 
     It runs the env's numpy function, so each call copies the predicted goals to the host: exact, but slower
-    than a torch reward on a GPU. Pickles as (env id, layout): the env is made again where it is loaded.
+    than a torch reward on a GPU. Pickles as (env spec, layout): the env is made again where it is loaded, with the
+    keyword arguments it was made with (``gym.make("FetchReach-v4", reward_type="dense")`` stays dense), unless
+    :meth:`use_env` hands it the env at hand first (``PSMPC.load(..., env=...)`` and ``set_env`` do).
 
     :param env_id: gymnasium id of the GoalEnv
     :param layout: slices of ``achieved_goal`` and ``desired_goal`` in the flat observation (:func:`goal_layout`)
-    :param compute_reward: the env's ``compute_reward``, if at hand (else made from ``env_id`` on first use)
+    :param compute_reward: the env's ``compute_reward``, if at hand (else made from the spec or id on first use)
+    :param env_spec: the env's ``spec`` (id plus the keyword arguments it was made with), preferred over ``env_id``
     """
 
     def __init__(
-        self, env_id: str | None, layout: dict[str, slice], compute_reward: Callable[..., object] | None = None
+        self,
+        env_id: str | None,
+        layout: dict[str, slice],
+        compute_reward: Callable[..., object] | None = None,
+        env_spec: object | None = None,
     ) -> None:
         self.env_id = env_id
+        self.env_spec = env_spec
         self.layout = layout
         self._compute_reward = compute_reward
 
     def __getstate__(self) -> dict[str, object]:
-        return {"env_id": self.env_id, "layout": self.layout, "_compute_reward": None}
+        return {"env_id": self.env_id, "env_spec": self.env_spec, "layout": self.layout, "_compute_reward": None}
+
+    def __setstate__(self, state: dict[str, object]) -> None:
+        self.__dict__.update({"env_spec": None, **state})  # pickled before the spec was kept: the id alone
+
+    def use_env(self, env: object) -> None:
+        """Score with this env's ``compute_reward`` (a GoalEnv, possibly wrapped)."""
+        self._compute_reward = env.unwrapped.compute_reward  # type: ignore[attr-defined]
 
     def __call__(self, obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
         if self._compute_reward is None:
             import gymnasium as gym
 
-            if self.env_id is None:
-                raise ValueError("GoalEnvReward needs an env id or a compute_reward function")
-            self._compute_reward = gym.make(self.env_id).unwrapped.compute_reward  # type: ignore[attr-defined]
+            if self.env_spec is None and self.env_id is None:
+                raise ValueError(
+                    "GoalEnvReward needs an env id or a compute_reward function: this GoalEnv has no registered id, so "
+                    "pass the env to PSMPC.load(path, env=...) or to model.set_env(env)"
+                )
+            self.use_env(gym.make(self.env_spec if self.env_spec is not None else self.env_id))  # type: ignore[arg-type]
         achieved = next_obs[:, self.layout["achieved_goal"]].detach().cpu().numpy()
         desired = next_obs[:, self.layout["desired_goal"]].detach().cpu().numpy()
-        values = np.asarray(self._compute_reward(achieved, desired, None), dtype=np.float32).reshape(-1)
+        compute_reward = self._compute_reward
+        assert compute_reward is not None
+        values = np.asarray(compute_reward(achieved, desired, None), dtype=np.float32).reshape(-1)
         return th.as_tensor(values, device=next_obs.device)

@@ -67,3 +67,45 @@ def test_load_with_a_goal_env_flattens_it_as_the_constructor_does(tiny_kwargs, t
         assert loaded.get_env() is not None and loaded.observation_space.shape == (16,)
         action, _ = loaded.predict(obs, deterministic=True)
         np.testing.assert_allclose(action, expected, atol=1e-6)
+
+
+def _planner_reward(model: PSMPC) -> np.ndarray:
+    gen = th.Generator().manual_seed(0)
+    obs = 0.1 * th.randn(4, model.observation_space.shape[0], generator=gen)
+    return model.policy.reward_fn(obs, th.zeros(4, 4), obs).numpy()
+
+
+def test_a_loaded_goal_model_keeps_the_reward_its_env_was_made_with(tiny_kwargs, tmp_path) -> None:
+    """``reward_type="dense"`` given to ``gym.make``: before the fix the load made the env again from its id
+    alone and planned with the sparse reward (-1 everywhere) with weights trained for the dense task."""
+    model = PSMPC("MlpPolicy", gym.make("FetchReach-v4", reward_type="dense"), seed=0, **tiny_kwargs)
+    expected = _planner_reward(model)
+    assert not np.all(expected == -1.0)  # dense: a distance, not the sparse -1 / 0
+    model.save(tmp_path / "fetch_dense")
+    np.testing.assert_allclose(_planner_reward(PSMPC.load(tmp_path / "fetch_dense")), expected, atol=1e-6)
+
+
+def test_a_goal_env_without_an_id_is_taken_by_load_and_set_env(tiny_kwargs, tmp_path) -> None:
+    from gymnasium.wrappers import TimeLimit
+    from gymnasium_robotics.envs.fetch.reach import MujocoFetchReachEnv
+
+    def make() -> gym.Env:
+        return TimeLimit(MujocoFetchReachEnv(reward_type="dense"), 50)  # no registry id: nothing to make it from
+
+    model = PSMPC("MlpPolicy", make(), seed=0, **tiny_kwargs)
+    model.learn(60)
+    model.save(tmp_path / "fetch_noid")
+    obs, _ = make().reset(seed=3)
+    expected, _ = model.predict(obs, deterministic=True)
+    loaded = PSMPC.load(tmp_path / "fetch_noid", env=make())  # before the fix: predict raised (no compute_reward)
+    action, _ = loaded.predict(obs, deterministic=True)
+    np.testing.assert_allclose(action, expected, atol=1e-6)
+
+    reloaded = PSMPC.load(tmp_path / "fetch_noid")
+    with pytest.raises(ValueError, match="set_env"):
+        reloaded.predict(obs, deterministic=True)  # no env given anywhere: the error says how to give one
+    reloaded.set_env(make())  # before the fix: "Observation spaces do not match" (Dict vs the flat Box)
+    action, _ = reloaded.predict(obs, deterministic=True)
+    np.testing.assert_allclose(action, expected, atol=1e-6)
+    reloaded.learn(20, reset_num_timesteps=False)
+    assert reloaded.num_timesteps == 80
