@@ -104,6 +104,9 @@ HalfCheetah-v5:
   # Plans in the default (bf16 here), unlike the arm entry: its documented runs were fp32, but the
   # 50k target needs the speed (0.088 vs 0.174 s per action, 1 thread) and on a trained 20k model bf16 moved the
   # chosen action by 1/7 of the planner's own seed noise (docs/benchmarks.md, sixth session). Not re-run in bf16.
+  # CEM of this size scores 1,959 with a perfect model (benchmarks/oracle_planner.py), below PETS' 4,200 at 50k;
+  # optimizer: icem at the same size scores 5,290-6,709 there, and was level with CEM at 20k (seed 0; no 50k run
+  # yet), so every documented run's CEM stays (docs/paper.md, HalfCheetah, twelfth session).
   horizon: 15
   population_size: 200
   num_elites: 20
