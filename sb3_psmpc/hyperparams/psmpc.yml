@@ -105,8 +105,8 @@ HalfCheetah-v5:
   # 50k target needs the speed (0.088 vs 0.174 s per action, 1 thread) and on a trained 20k model bf16 moved the
   # chosen action by 1/7 of the planner's own seed noise (docs/benchmarks.md, sixth session). Not re-run in bf16.
   # CEM of this size scores 1,959 with a perfect model (benchmarks/oracle_planner.py), below PETS' 4,200 at 50k;
-  # optimizer: icem at the same size scores 5,290-6,709 there, and was level with CEM at 20k (seed 0; no 50k run
-  # yet), so every documented run's CEM stays (docs/paper.md, HalfCheetah, twelfth session).
+  # optimizer: icem at the same size scores 5,290-6,709 there, but PSMPC with it scored 700 / 650 at 20k against
+  # CEM's 713 / 1049 (seeds 0 / 1; no 50k run yet), so CEM stays (docs/paper.md, HalfCheetah, twelfth session).
   horizon: 15
   population_size: 200
   num_elites: 20
