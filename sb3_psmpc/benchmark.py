@@ -39,7 +39,7 @@ import torch.nn.functional as F
 
 from sb3_psmpc.dynamics import FitReport, PlanningWeights, ProbabilisticEnsemble
 from sb3_psmpc.hyperparams import load_hyperparams
-from sb3_psmpc.planning import CEMOptimizer, Planner, TrajectoryEvaluator, auto_planning_dtype
+from sb3_psmpc.planning import Planner, TrajectoryEvaluator, auto_planning_dtype, make_optimizer
 from sb3_psmpc.rewards import half_cheetah_reward
 
 __all__ = [
@@ -80,9 +80,10 @@ class PlannerConfig:
     num_particles: int = 20
     propagation: str = "tsinf"
     thompson: bool = False
+    optimizer: str = "cem"
 
 
-def _yaml_config(env_id: str, name: str, thompson: bool) -> PlannerConfig:
+def _yaml_config(env_id: str, name: str, thompson: bool, optimizer: str | None = None) -> PlannerConfig:
     hp = load_hyperparams(env_id)
     net_arch = tuple(hp.get("policy_kwargs", {}).get("net_arch", (200, 200, 200, 200)))
     return PlannerConfig(
@@ -96,6 +97,7 @@ def _yaml_config(env_id: str, name: str, thompson: bool) -> PlannerConfig:
         num_particles=int(hp.get("num_particles", 20)),
         propagation=str(hp.get("propagation", "tsinf")),
         thompson=thompson,
+        optimizer=optimizer or str(hp.get("optimizer", "cem")),
     )
 
 
@@ -106,6 +108,8 @@ def planner_configs() -> dict[str, PlannerConfig]:
         PlannerConfig("pets-halfcheetah-thompson", thompson=True),
         _yaml_config("HalfCheetah-v5", "yaml-halfcheetah", thompson=False),
         _yaml_config("HalfCheetah-v5", "yaml-halfcheetah-thompson", thompson=True),
+        # The YAML's sizes with iCEM (its defaults otherwise), whose perfect-model ceiling is 3x CEM's there.
+        _yaml_config("HalfCheetah-v5", "yaml-halfcheetah-icem", thompson=False, optimizer="icem"),
         # For tests and smoke runs: seconds, not minutes.
         PlannerConfig(
             "tiny",
@@ -277,7 +281,7 @@ def build_planner(cfg: PlannerConfig, ens: ProbabilisticEnsemble, dtype: th.dtyp
     evaluator = TrajectoryEvaluator(
         ens, half_cheetah_reward, None, cfg.num_particles, propagation or cfg.propagation, dtype=dtype
     )
-    optimizer = CEMOptimizer(cfg.population_size, cfg.num_elites, cfg.iterations)
+    optimizer = make_optimizer(cfg.optimizer, cfg.population_size, cfg.num_elites, cfg.iterations)
     return Planner(evaluator, optimizer, -th.ones(cfg.act_dim), th.ones(cfg.act_dim), cfg.horizon)
 
 

@@ -189,3 +189,19 @@ def test_first_step_predicts_each_candidate_once_and_matches_a_plain_rollout(lea
                 returns += reward(state.reshape(-1, 3), act.reshape(-1, 2), nxt.reshape(-1, 3)).view(n_envs, -1)
             state = nxt
     th.testing.assert_close(got, returns.view(n_envs, n_cand, n_part).mean(-1), rtol=1e-4, atol=1e-5)
+
+
+def test_benchmark_configs_time_the_optimizer_they_name() -> None:
+    from sb3_psmpc.benchmark import PLANNER_CONFIGS, build_planner
+    from sb3_psmpc.planning import CEMOptimizer, ICEMOptimizer
+
+    tiny_icem = PlannerConfig("tiny-icem", ensemble_size=2, hidden_sizes=(8,), population_size=16, num_elites=4,
+                              iterations=2, horizon=4, num_particles=2, optimizer="icem")  # fmt: skip
+    planner = build_planner(tiny_icem, make_ensemble(tiny_icem), th.float32)
+    assert isinstance(planner.optimizer, ICEMOptimizer)
+    result = planner.plan(th.zeros(1, tiny_icem.obs_dim), planner.initial_mean(1))
+    assert result.solution.shape == (1, 4, tiny_icem.act_dim) and bool(result.solution.isfinite().all())
+    assert PLANNER_CONFIGS["yaml-halfcheetah-icem"].optimizer == "icem"
+    assert PLANNER_CONFIGS["yaml-halfcheetah"].optimizer == "cem"
+    yaml = PLANNER_CONFIGS["yaml-halfcheetah"]
+    assert isinstance(build_planner(yaml, make_ensemble(yaml), th.float32).optimizer, CEMOptimizer)
