@@ -14,6 +14,7 @@ returns and the env's reward parts (``reward_*`` of ``info``), summed over the e
 from __future__ import annotations
 
 import argparse
+import json
 import time
 
 import gymnasium as gym
@@ -39,6 +40,7 @@ class SimulatorPlanner:
         iterations: int,
         horizon: int,
         reward: str | None = None,
+        optimizer_kwargs: dict[str, float] | None = None,
     ):
         self.env = env.unwrapped
         spec = get_reward_spec(env.spec.id if env.spec is not None else None)
@@ -48,7 +50,7 @@ class SimulatorPlanner:
         low = th.as_tensor(env.action_space.low, dtype=th.float32)
         high = th.as_tensor(env.action_space.high, dtype=th.float32)
         # PSMPC's planner for its warm start (initial mean, shift); the simulator replaces its evaluator.
-        optimizer = make_optimizer(optimizer_name, population, elites, iterations)
+        optimizer = make_optimizer(optimizer_name, population, elites, iterations, **(optimizer_kwargs or {}))
         self.planner = Planner(None, optimizer, low, high, horizon)  # type: ignore[arg-type]
         self.model = self.env.model
         self.scratch = mujoco.MjData(self.model)
@@ -112,13 +114,18 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--episodes", type=int, default=3)
     parser.add_argument("--seed", type=int, default=1000)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument(
+        "--optimizer-kwargs", type=json.loads, default=None, help="JSON for the optimizer, e.g. '{\"beta\": 0.0}'"
+    )
     parser.add_argument("--max-episode-steps", type=int, default=None, help="cut each episode here (default: the env's)")
     args = parser.parse_args(argv)
     th.set_num_threads(args.threads)
     for config in args.configs:
         name, population, elites, iterations, horizon = config.split(":")
         env = gym.make(args.env, max_episode_steps=args.max_episode_steps)
-        planner = SimulatorPlanner(env, name, int(population), int(elites), int(iterations), int(horizon), args.reward)
+        planner = SimulatorPlanner(
+            env, name, int(population), int(elites), int(iterations), int(horizon), args.reward, args.optimizer_kwargs
+        )
         env.reset(seed=args.seed)
         began = time.perf_counter()
         results = [deterministic_episode(planner, env) for _ in range(args.episodes)]
@@ -126,7 +133,8 @@ def main(argv: list[str] | None = None) -> None:
         parts = {k: round(float(np.mean([r.reward_parts.get(k, 0.0) for r in results])), 2) for k in results[0].reward_parts}
         seconds = (time.perf_counter() - began) / sum(r.steps for r in results)
         print(
-            f"{args.env} {config} (planning reward {args.reward or 'env'}): returns {returns}, "
+            f"{args.env} {config} {json.dumps(args.optimizer_kwargs or {})} (planning reward {args.reward or 'env'}): "
+            f"returns {returns}, "
             f"mean {np.mean(returns):.2f} +- {np.std(returns):.2f}; "
             f"mean parts {parts}; {seconds:.2f} s per step",
             flush=True,
