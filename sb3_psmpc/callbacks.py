@@ -32,25 +32,29 @@ class ActorEvalCallback(EvalCallback):
             if model.get_vec_normalize_env() is not None:
                 # What the parent does before its own evaluation: the eval env normalises with the training stats.
                 sync_envs_normalization(self.training_env, self.eval_env)
-            # A PSMPC is evaluated through its own predict, which un-normalises a VecNormalize-d observation before
-            # the actor sees it; any other model with an actor (SB3's SAC) through that actor, as before.
-            switch = hasattr(model, "act_with")
-            acting_with = model.act_with if switch else None
-            if switch:
-                model.act_with = "actor"
-            try:
-                returns, _ = evaluate_policy(
-                    model if switch else model.actor,
-                    self.eval_env,
-                    n_eval_episodes=self.n_eval_episodes,
-                    deterministic=self.deterministic,
-                    return_episode_rewards=True,
-                )
-            finally:
-                if switch:
-                    model.act_with = acting_with
-            mean = float(np.mean(returns))
+            mean = self._actor_mean_return(model)
             self.actor_results.append((self.num_timesteps, mean))
             # Recorded before the parent's evaluation, whose logger.dump() then writes both.
             self.logger.record("eval/actor_mean_reward", mean)
         return super()._on_step()
+
+    def _actor_mean_return(self, model: Any) -> float:
+        def evaluate(policy: Any) -> float:
+            returns, _ = evaluate_policy(
+                policy,
+                self.eval_env,
+                n_eval_episodes=self.n_eval_episodes,
+                deterministic=self.deterministic,
+                return_episode_rewards=True,
+            )
+            return float(np.mean(returns))
+
+        if not hasattr(model, "act_with"):
+            return evaluate(model.actor)  # any other model with an actor (SB3's SAC), as before
+        # A PSMPC is evaluated through its own predict, which un-normalises a VecNormalize-d observation before the
+        # actor sees it.
+        acting_with, model.act_with = model.act_with, "actor"
+        try:
+            return evaluate(model)
+        finally:
+            model.act_with = acting_with

@@ -320,6 +320,19 @@ def test_actor_eval_callback_logs_actor_return(tmp_path) -> None:
     assert all(np.isfinite(mean) for _, mean in callback.actor_results)
 
 
+def test_actor_eval_callback_evaluates_the_actor_of_another_algorithm() -> None:
+    """SB3's SAC has an actor but no act_with: the callback evaluates its actor, as for any SB3 model."""
+    from stable_baselines3 import SAC
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from sb3_psmpc import ActorEvalCallback
+
+    callback = ActorEvalCallback(make_vec_env("Pendulum-v1", seed=5), n_eval_episodes=1, eval_freq=30, verbose=0)
+    SAC("MlpPolicy", "Pendulum-v1", learning_starts=10, seed=0).learn(60, callback=callback)
+    assert [steps for steps, _ in callback.actor_results] == [30, 60]
+    assert all(np.isfinite(mean) for _, mean in callback.actor_results)
+
+
 def test_a_saved_replay_buffer_resumes_distillation_with_every_label(distilled, tmp_path) -> None:
     model = distilled
     model.save(tmp_path / "model")
