@@ -9,7 +9,7 @@ terminal.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 from stable_baselines3.common.buffers import ReplayBuffer
@@ -56,15 +56,35 @@ class TransitionBuffer(ReplayBuffer):
         super().__init__(*args, **kwargs)
         self.label_chunks: list[LabelChunk] = []
         self.actor_states: list[np.ndarray] = []
+        #: ``(buffer_size, n_envs)``: transitions stored for the row layout but left out of the model's data (their
+        #: next state is unknown, e.g. a terminal observation that VecNormalize clipped)
+        self.lost = np.zeros((self.buffer_size, self.n_envs), dtype=bool)
 
     def __setstate__(self, state: dict) -> None:
-        # A buffer pickled before the distillation data moved here has none.
+        # A buffer pickled before the distillation data moved here has none, nor lost transitions.
         state.setdefault("label_chunks", [])
         state.setdefault("actor_states", [])
+        state.setdefault("lost", np.zeros((state["buffer_size"], state["n_envs"]), dtype=bool))
         self.__dict__.update(state)
 
+    def add(  # type: ignore[override]
+        self,
+        obs: np.ndarray,
+        next_obs: np.ndarray,
+        action: np.ndarray,
+        reward: np.ndarray,
+        done: np.ndarray,
+        infos: list[dict[str, Any]],
+        lost: np.ndarray | None = None,
+    ) -> None:
+        """SB3's ``add`` of one row (one transition per env); ``lost`` marks the envs whose transition the model must
+        not be fitted on."""
+        self.lost[self.pos] = False if lost is None else lost  # the row super().add fills, before pos moves on
+        super().add(obs, next_obs, action, reward, done, infos)
+
     def num_transitions(self) -> int:
-        return self.size() * self.n_envs
+        """Transitions the model can be fitted on (lost ones excluded)."""
+        return self.size() * self.n_envs - int(self.lost[: self.size()].sum())
 
     def all_transitions(self) -> Transitions:
         """Every stored transition, flattened over envs (``(N, dim)`` arrays)."""
@@ -88,7 +108,10 @@ class TransitionBuffer(ReplayBuffer):
         dones = flat(self.dones).reshape(-1)
         timeouts = flat(self.timeouts).reshape(-1)
         terminated = (dones > 0.5) & ~(timeouts > 0.5)
-        return Transitions(obs, actions, next_obs, rewards, terminated)
+        kept = ~flat(self.lost).reshape(-1)
+        if not kept.any():
+            raise ValueError("Every stored transition is marked lost: collect transitions before fitting the model")
+        return Transitions(obs[kept], actions[kept], next_obs[kept], rewards[kept], terminated[kept])
 
     def sample_states(self, n: int, rng: np.random.Generator) -> np.ndarray:
         """``n`` observations drawn uniformly from the buffer, e.g. for labelling by the planner."""

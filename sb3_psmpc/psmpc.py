@@ -300,6 +300,7 @@ class PSMPC(BaseAlgorithm):
         self._n_updates = 0
         self._episodes_since_fit = 0
         self._plan_state: PlanState | None = None
+        self._note_obs_normalization()
         if getattr(self, "observation_space", None) is not None:
             _check_observation_space(self.observation_space)
         if getattr(self, "action_space", None) is not None:
@@ -434,7 +435,7 @@ class PSMPC(BaseAlgorithm):
             self._actor_episodes_left = np.zeros(self.env.num_envs, dtype=np.int64)
         if len(self._planned_in_episode) != self.env.num_envs:
             self._planned_in_episode = np.zeros(self.env.num_envs, dtype=bool)
-        self._check_finite(self._current_obs(), "the env reset")
+        self._check_finite(self._current_obs(), "the env's reset")
         callback.on_rollout_start()
         while self.num_timesteps < total_timesteps:
             if self.num_timesteps < self.learning_starts or not self._can_fit():
@@ -515,6 +516,26 @@ class PSMPC(BaseAlgorithm):
                 "refusing to store it, it would corrupt the model"
             )
 
+    def _clipped_by_vec_normalize(self, terminal: np.ndarray, env_index: int) -> bool:
+        """Whether VecNormalize clipped this normalised terminal observation, losing its raw value.
+
+        VecNormalize hands the terminal observation over normalised and clipped to ``clip_obs``, and keeps no raw
+        copy (``get_original_obs`` holds the reset observation). Un-normalising a clipped value gives a state the
+        env never reached, so such a transition is left out of the model's data, with a warning.
+        """
+        vec_normalize = self._vec_normalize_env
+        assert vec_normalize is not None
+        if not vec_normalize.norm_obs or not (np.abs(terminal) >= vec_normalize.clip_obs).any():
+            return False
+        warnings.warn(
+            f"VecNormalize clipped the terminal observation of env {env_index} at step {self.num_timesteps} to "
+            f"+-clip_obs={vec_normalize.clip_obs}; its raw value is lost, so this transition is left out of the "
+            "model's data. Give VecNormalize a larger clip_obs (e.g. VecNormalize(env, clip_obs=1e6)) to keep every "
+            "transition",
+            stacklevel=3,
+        )
+        return True
+
     def _step_env(self, actions: np.ndarray, callback: BaseCallback, log_interval: int | None) -> bool:
         assert self.env is not None
         new_obs, rewards, dones, infos = self.env.step(actions)
@@ -533,17 +554,29 @@ class PSMPC(BaseAlgorithm):
             # Observation spaces are checked to be flat Boxes, so the VecEnv returns arrays, never tuples.
             new_obs_raw, rewards_raw = cast(np.ndarray, new_obs), rewards
         next_obs = np.array(new_obs_raw, dtype=np.float32, copy=True)
+        lost = np.zeros(self.env.num_envs, dtype=bool)  # transitions whose raw next state cannot be known
         i: int | np.integer[Any]  # an int here, a numpy integer in the np.flatnonzero loop below
         for i, done in enumerate(dones):
             if done and infos[i].get("terminal_observation") is not None:
                 terminal = infos[i]["terminal_observation"]
                 if self._vec_normalize_env is not None:
+                    lost[i] = self._clipped_by_vec_normalize(terminal, int(i))
                     terminal = self._vec_normalize_env.unnormalize_obs(terminal)
                 next_obs[i] = terminal
-        self._check_finite(next_obs, f"env.step (timestep {self.num_timesteps})")
+        self._check_finite(next_obs, "env.step")
+        # Where an env ended its episode, new_obs holds its reset observation: the next transition's obs.
+        self._check_finite(np.asarray(new_obs_raw, dtype=np.float32), "the env's reset")
         if not np.isfinite(rewards_raw).all():
             raise ValueError(f"NaN or inf reward {rewards_raw} at step {self.num_timesteps}")
-        self.replay_buffer.add(self._current_obs(), next_obs, actions, rewards_raw, dones, infos)  # type: ignore[arg-type]
+        self.replay_buffer.add(
+            self._current_obs(),
+            next_obs,
+            actions,
+            rewards_raw,
+            dones,
+            infos,
+            lost=lost,  # type: ignore[arg-type]
+        )
 
         self._last_obs = new_obs  # type: ignore[assignment]
         if self._vec_normalize_env is not None:
@@ -716,6 +749,13 @@ class PSMPC(BaseAlgorithm):
             observation = self._flatten_goal_obs(observation)
         if self._vec_normalize_env is not None:
             observation = cast(np.ndarray, self._vec_normalize_env.unnormalize_obs(np.asarray(observation)))
+        elif self.env is None and self._env_normalizes_obs:
+            raise ValueError(
+                "This model was trained under VecNormalize(norm_obs=True): predict takes the normalised observations "
+                "that env returns, and needs its statistics to un-normalise them. Attach it: "
+                "PSMPC.load(path, env=VecNormalize.load(stats_path, venv)) or model.set_env(vec_normalize_env); "
+                "or pass raw observations to model.policy.predict"
+            )
         if self._act_with == "actor":
             assert self.policy.actor is not None
             return self.policy.actor.predict(observation, state, episode_start, deterministic)
@@ -848,7 +888,8 @@ class PSMPC(BaseAlgorithm):
                 f"{path!r} holds a model with policy {policy_class.__name__}, not a {cls.__name__} model: load it "
                 "with the algorithm that saved it (e.g. SAC.load)"
             )
-        missing += [name for name in cls._SAVED_STATE_DICTS if name not in params]
+        expected = [*cls._SAVED_STATE_DICTS, *(["policy.actor.optimizer"] if (data or {}).get("distill") else [])]
+        missing += [name for name in expected if name not in params]
         if missing:
             raise ValueError(
                 f"Could not load a {cls.__name__} model from {path!r}: the file is truncated or corrupt "
@@ -857,6 +898,8 @@ class PSMPC(BaseAlgorithm):
         if rewind is not None:
             cast(io.IOBase, path).seek(rewind)
         model = super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
+        if env is not None:
+            model._note_obs_normalization()  # the env given, not the saved flag of the env it was trained with
         if goal_env is not None and model._goal_reward_fn is not None:
             model._goal_reward_fn.use_env(goal_env)  # the env at hand, not one made again from the saved spec
         return model
@@ -868,6 +911,13 @@ class PSMPC(BaseAlgorithm):
                 self._goal_reward_fn.use_env(env)
             env = FlattenObservation(env)
         super().set_env(env, force_reset)
+        self._note_obs_normalization()
+
+    def _note_obs_normalization(self) -> None:
+        # Saved with the model: after a load without an env, predict can tell that its input would be normalised
+        # and refuse it, instead of planning on it as if it were raw.
+        vec_normalize = getattr(self, "_vec_normalize_env", None)
+        self._env_normalizes_obs = vec_normalize is not None and bool(vec_normalize.norm_obs)
 
 
 class MPC(PSMPC):

@@ -57,6 +57,30 @@ def test_nan_observation_names_the_step(tiny_kwargs) -> None:
     assert model.replay_buffer.num_transitions() == 24  # nothing corrupt was stored
 
 
+class NaNOnSecondReset(PointEnv):
+    """A broken reset: the env's second reset (an auto-reset inside learn) returns NaN."""
+
+    def __init__(self) -> None:
+        super().__init__(max_steps=20)
+        self.resets = 0
+
+    def reset(self, *, seed=None, options=None):
+        obs, info = super().reset(seed=seed, options=options)
+        self.resets += 1
+        return (obs * np.nan if self.resets == 2 else obs), info
+
+
+def test_nan_from_an_auto_reset_is_refused_before_it_is_stored(tiny_kwargs) -> None:
+    # The step that ends episode 1 returns a finite terminal observation and a NaN reset observation: the
+    # reset one would be stored as the next transition's obs and fitted on.
+    model = PSMPC("MlpPolicy", NaNOnSecondReset(), reward_fn=point_reward, **{**tiny_kwargs, "learning_starts": 30})
+    with pytest.raises(ValueError, match=r"NaN or inf in the observation of env\(s\) \[0\] after the env's reset \(step 20\)"):
+        model.learn(60)
+    assert model.replay_buffer.num_transitions() == 19  # the step that brought the NaN is refused whole
+    assert np.isfinite(model.replay_buffer.all_transitions().obs).all()
+    assert not model.policy.ensemble.fitted
+
+
 def test_reward_fn_wrong_shape(tiny_kwargs) -> None:
     def column_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
         return -(next_obs[:, :1] ** 2)  # (N, 1) instead of (N,)
@@ -143,6 +167,16 @@ def test_missing_optimizer_or_spaces_is_a_corrupt_file(saved_model, tmp_path) ->
     rewrite_zip(saved_model, no_space, drop_space)
     with pytest.raises(ValueError, match=r"truncated or corrupt .*observation_space"):
         PSMPC.load(no_space)
+
+
+def test_a_distilled_model_without_its_actor_optimizer_is_a_corrupt_file(tiny_kwargs, tmp_path) -> None:
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, distill=True, **tiny_kwargs)
+    path = tmp_path / "distilled.zip"
+    model.save(path)
+    broken = tmp_path / "no_actor_optimizer.zip"
+    rewrite_zip(path, broken, lambda name, data: None if name == "policy.actor.optimizer.pth" else data)
+    with pytest.raises(ValueError, match=r"truncated or corrupt .*policy\.actor\.optimizer"):
+        PSMPC.load(broken)
 
 
 def test_load_from_an_env_id_and_from_a_file_object(saved_model) -> None:

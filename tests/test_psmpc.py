@@ -371,3 +371,90 @@ def test_under_vecnormalize_predict_and_eval_callback_plan_on_raw_observations(t
     from_env, _ = model.predict(normalised, deterministic=True)
     from_raw, _ = model.policy.predict(raw, deterministic=True)
     np.testing.assert_allclose(from_env, from_raw, atol=1e-6)
+
+
+def test_a_model_trained_under_vecnormalize_needs_its_statistics_to_predict_after_load(tiny_kwargs, tmp_path) -> None:
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    env = VecNormalize(make_vec_env("Pendulum-v1", n_envs=1, seed=0))
+    model = PSMPC("MlpPolicy", env, seed=0, **tiny_kwargs)
+    model.learn(80)
+    model.save(tmp_path / "model.zip")
+    env.save(str(tmp_path / "stats.pkl"))
+    normalised = env.normalize_obs(np.array([[0.6, -0.8, 1.5]], dtype=np.float32))
+    expected, _ = model.predict(normalised, deterministic=True)
+
+    # Loaded without an env, predict cannot know that its input is normalised: it must say so, not plan on it.
+    loaded = PSMPC.load(tmp_path / "model.zip")
+    with pytest.raises(ValueError, match=r"VecNormalize.*set_env"):
+        loaded.predict(normalised, deterministic=True)
+    eval_env = VecNormalize.load(str(tmp_path / "stats.pkl"), make_vec_env("Pendulum-v1", n_envs=1, seed=1))
+    eval_env.training = False
+    with pytest.raises(ValueError, match="VecNormalize"):
+        evaluate_policy(loaded, eval_env, n_eval_episodes=1)
+    loaded.set_env(eval_env)
+    np.testing.assert_allclose(loaded.predict(normalised, deterministic=True)[0], expected, atol=1e-6)
+    # A raw env attached instead: its observations are raw, and predict takes them as they are.
+    raw_env = PSMPC.load(tmp_path / "model.zip", env="Pendulum-v1")
+    raw = eval_env.unnormalize_obs(normalised)
+    np.testing.assert_allclose(raw_env.predict(raw, deterministic=True)[0], expected, atol=1e-6)
+    raw_env.save(tmp_path / "raw.zip")  # now a model of a raw env: loaded alone, it takes raw observations
+    np.testing.assert_allclose(PSMPC.load(tmp_path / "raw.zip").predict(raw, deterministic=True)[0], expected, atol=1e-6)
+
+
+class JumpAtTheEnd(gym.Env):
+    """Observations near 0, but the terminal one jumps to 50: a crash state VecNormalize clips at clip_obs."""
+
+    observation_space = gym.spaces.Box(-np.inf, np.inf, (2,), np.float32)
+    action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return self.np_random.normal(0.0, 0.1, 2).astype(np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        done = self.t >= 20
+        obs = np.full(2, 50.0) if done else self.np_random.normal(0.0, 0.1, 2)
+        return obs.astype(np.float32), 0.0, done, False, {}
+
+
+def x_cost(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+    return -(next_obs[:, 0] ** 2)
+
+
+def test_a_terminal_observation_clipped_by_vecnormalize_is_left_out_not_stored_wrong(tiny_kwargs) -> None:
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    venv = VecNormalize(DummyVecEnv([JumpAtTheEnd, JumpAtTheEnd]), norm_obs=True, norm_reward=False)
+    model = PSMPC("MlpPolicy", venv, reward_fn=x_cost, seed=0, **{**tiny_kwargs, "learning_starts": 200})
+    with pytest.warns(UserWarning, match=r"VecNormalize clipped the terminal observation.*clip_obs"):
+        model.learn(100)
+    data = model.replay_buffer.all_transitions()
+    # 50 steps per env, episodes of 20: the 2 x 2 terminal transitions are lost to the clip, the rest is kept.
+    assert len(data.obs) == 100 - 4
+    assert np.abs(data.next_obs).max() < 2.0  # no clipped-then-unnormalised crash state passed for a raw one
+    assert not data.terminated.any()
+
+    # With a clip wide enough for the crash state, the raw terminal observation is recovered and stored.
+    venv = VecNormalize(DummyVecEnv([JumpAtTheEnd]), norm_obs=True, norm_reward=False, clip_obs=1e6)
+    model = PSMPC("MlpPolicy", venv, reward_fn=x_cost, seed=0, **{**tiny_kwargs, "learning_starts": 200})
+    model.learn(40)
+    data = model.replay_buffer.all_transitions()
+    assert len(data.obs) == 40
+    np.testing.assert_allclose(data.next_obs[data.terminated], 50.0, rtol=1e-4)
+
+
+def test_a_replay_buffer_pickled_before_lost_transitions_were_tracked_still_loads(tiny_kwargs, tmp_path) -> None:
+    import pickle
+
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, **tiny_kwargs)
+    model.learn(30)
+    state = dict(model.replay_buffer.__dict__)
+    del state["lost"]  # as a buffer saved by an earlier version holds it
+    old = object.__new__(type(model.replay_buffer))
+    old.__dict__.update(state)
+    restored = pickle.loads(pickle.dumps(old))
+    assert restored.num_transitions() == 30
+    np.testing.assert_array_equal(restored.all_transitions().obs, model.replay_buffer.all_transitions().obs)
