@@ -364,7 +364,14 @@ class MPCPolicy(BasePolicy):
         episode_start: np.ndarray | None = None,
         deterministic: bool = False,
     ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
-        """Plan from raw observations; ``state`` carries the warm-start plan between calls (see module doc)."""
+        """Plan from raw observations; ``state`` carries the warm-start plan between calls (see module doc).
+
+        ``deterministic=True`` plans with the whole ensemble under ``propagation`` (the Thompson member in
+        ``state`` is not used: evaluation scores the posterior mean, not one sample of it), drawing its samples
+        from a generator seeded with :data:`DETERMINISTIC_SEED` at every call. With no ``state`` the action is
+        then a pure function of the weights and the observation; with one, also of its warm-start plan.
+        ``deterministic=False`` (training) plans with each env's member where Thompson sampling drew one.
+        """
         if isinstance(observation, dict):
             raise ValueError("MPCPolicy takes flat Box observations; wrap Dict observation envs in FlattenObservation")
         obs = np.asarray(observation, dtype=np.float32)
