@@ -21,34 +21,34 @@ from typing import Any
 
 import numpy as np
 
-from sb3_psmpc.compare import EVAL_SEED_OFFSET, RunSpec, deterministic_episode, read_earlier_results, run_many, write_csv
+from sb3_psmpc.compare import EVAL_SEED_OFFSET, RunSpec, read_earlier_results, run_many, seeded_evaluation, write_csv
 
 BUDGETS = {"Pendulum-v1": 2_000, "InvertedPendulum-v5": 3_000, "Reacher-v5": 5_000, "sb3_psmpc/Arm7DoFReach-v0": 15_000}
 
 
 class UniformActions:
-    """Acts like an SB3 model for :func:`~sb3_psmpc.compare.deterministic_episode`, with uniformly random actions
+    """Acts like an SB3 model for :func:`~sb3_psmpc.compare.seeded_evaluation`, with uniformly random actions
     drawn from (and seeded through) the action space."""
 
     def __init__(self, action_space: Any) -> None:
         self.action_space = action_space
 
     def predict(self, obs: Any, state: Any = None, episode_start: Any = None, deterministic: bool = False) -> tuple[Any, Any]:
+        if np.ndim(obs) > 1:  # a VecEnv's batch of observations: one action per env
+            return np.stack([self.action_space.sample() for _ in range(len(obs))]), state
         return self.action_space.sample(), state
 
 
-def random_return(env_id: str, episodes: int = 10, seed: int = EVAL_SEED_OFFSET) -> float:
-    """Mean return of uniformly random actions on the eval env's seeding (the baseline of "90% from random"):
-    from the same start states as every evaluation of the run whose eval env is seeded ``seed``."""
-    import gymnasium as gym
+def random_return(env_id: str, episodes: int = 10, seed: int = 0) -> float:
+    """Mean return of uniformly random actions (the baseline of "90% from random") in the harness's evaluation of
+    run seed ``seed``, so from the same start states as every evaluation of that run."""
+    from stable_baselines3.common.env_util import make_vec_env
 
     import sb3_psmpc.envs  # noqa: F401
 
-    env = gym.make(env_id)
-    env.reset(seed=seed)
-    env.action_space.seed(seed)
-    agent = UniformActions(env.action_space)
-    return float(np.mean([deterministic_episode(agent, env).episode_return for _ in range(episodes)]))
+    eval_env = make_vec_env(env_id, n_envs=1)
+    eval_env.action_space.seed(seed + EVAL_SEED_OFFSET)
+    return float(np.mean(seeded_evaluation(UniformActions(eval_env.action_space), eval_env, seed, episodes)))
 
 
 def fraction_from_random(actor: float, planner: float, random: float) -> float:
@@ -177,7 +177,7 @@ def main(argv: list[str] | None = None) -> None:
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     # Per run: the harness re-seeds each run's eval env (seed + EVAL_SEED_OFFSET) at every evaluation.
-    random_returns = {(env_id, seed): random_return(env_id, seed=seed + EVAL_SEED_OFFSET) for env_id, seed, *_ in lat_rows}
+    random_returns = {(env_id, seed): random_return(env_id, args.n_eval_episodes, seed) for env_id, seed, *_ in lat_rows}
     for env_id, seed, actor_s, planner_s, ratio in lat_rows:
         final = max(r.timesteps for r in rows if r.env_id == env_id and r.seed == seed)
         planner = next(

@@ -54,7 +54,7 @@ def main(argv: list[str] | None = None) -> None:
             float(np.mean(seeded_evaluation(policy, eval_env, seed, args.n_eval_episodes)))
             for policy in (model.policy, model.actor)
         )
-        base = random_return(env_id, args.n_eval_episodes, seed + EVAL_SEED_OFFSET)
+        base = random_return(env_id, args.n_eval_episodes, seed)
         frac = fraction_from_random(actor, planner, base)
         print(f"| {path} | {env_id} | {seed} | {planner:.2f} | {actor:.2f} | {base:.2f} | {frac:.2f} |", flush=True)
 

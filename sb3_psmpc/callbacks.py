@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import copy
+import warnings
 from typing import Any
 
 import numpy as np
 from stable_baselines3.common.callbacks import EvalCallback
 from stable_baselines3.common.evaluation import evaluate_policy
-from stable_baselines3.common.vec_env import sync_envs_normalization
+from stable_baselines3.common.vec_env import VecEnv, sync_envs_normalization
 
 __all__ = ["ActorEvalCallback"]
 
@@ -32,7 +34,11 @@ class ActorEvalCallback(EvalCallback):
             if model.get_vec_normalize_env() is not None:
                 # What the parent does before its own evaluation: the eval env normalises with the training stats.
                 sync_envs_normalization(self.training_env, self.eval_env)
+            # The actor plays first; the eval env is then put back as it was, so that SB3's evaluation of the planner
+            # starts from the same states as the actor's, and scores what a plain EvalCallback would.
+            snapshot = _reset_state(self.eval_env)
             mean = self._actor_mean_return(model)
+            _restore_reset_state(self.eval_env, snapshot)
             self.actor_results.append((self.num_timesteps, mean))
             # Recorded before the parent's evaluation, whose logger.dump() then writes both.
             self.logger.record("eval/actor_mean_reward", mean)
@@ -58,3 +64,29 @@ class ActorEvalCallback(EvalCallback):
             return evaluate(model)
         finally:
             model.act_with = acting_with
+
+
+def _reset_state(env: VecEnv) -> tuple[list[Any], list[Any], list[Any]] | None:
+    """What decides the eval env's next start states: each env's RNG and the seeds and options waiting for its next
+    reset. ``None`` (with a warning) where the VecEnv does not expose them."""
+    base = env.unwrapped
+    try:
+        generators = copy.deepcopy(env.get_attr("np_random"))
+        return generators, list(base._seeds), list(base._options)  # type: ignore[attr-defined]
+    except (AttributeError, TypeError) as error:
+        warnings.warn(
+            f"ActorEvalCallback cannot save the eval env's RNG ({error}): the planner is evaluated from other start states "
+            "than the actor",
+            stacklevel=3,
+        )
+        return None
+
+
+def _restore_reset_state(env: VecEnv, state: tuple[list[Any], list[Any], list[Any]] | None) -> None:
+    if state is None:
+        return
+    generators, seeds, options = state
+    base = env.unwrapped
+    for index, generator in enumerate(generators):
+        env.set_attr("np_random", generator, indices=[index])
+    base._seeds, base._options = seeds, options  # type: ignore[attr-defined]

@@ -453,7 +453,7 @@ class PSMPC(BaseAlgorithm):
             # The budget ended with an iteration: fit on its data now, not at the next learn(), so the model
             # returned (and saved, and evaluated) has learned from every episode it collected.
             self._fit_iteration()
-            self.logger.dump(step=self.num_timesteps)  # this fit's losses, as the episodes' dumps carry the others
+            self._dump_logs()  # this fit's losses in a full row (timesteps, episodes), as the episodes' dumps carry the others
         callback.on_training_end()
         return self
 

@@ -369,3 +369,67 @@ def test_an_episode_of_random_actions_is_not_the_mpc_episode() -> None:
     model.learn(600)
     # Steps 0-199 random, 200-399 the planner (MPC), 400-599 the actor.
     assert planned_at == list(range(200, 400))
+
+
+class StartRecorder(gym.Wrapper):
+    """Records the first observation of every episode (every reset, auto-resets included)."""
+
+    starts: list[np.ndarray] = []
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        StartRecorder.starts.append(np.array(obs))
+        return obs, info
+
+
+def test_actor_eval_callback_scores_actor_and_planner_from_the_start_states_of_a_plain_eval() -> None:
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from sb3_psmpc import ActorEvalCallback
+
+    # A plain EvalCallback's evaluation of 2 episodes on this env resets it 3 times (the last an auto-reset).
+    reference_env = gym.make("Pendulum-v1")
+    reference = [reference_env.reset(seed=5)[0], reference_env.reset()[0], reference_env.reset()[0]]
+    StartRecorder.starts = []
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, distill=True, actor_epochs=2, label_states_per_iter=4, **TINY)
+    eval_env = make_vec_env("Pendulum-v1", seed=5, wrapper_class=StartRecorder)
+    callback = ActorEvalCallback(eval_env, n_eval_episodes=2, eval_freq=60, verbose=0)
+    model.learn(60, callback=callback)
+    assert len(StartRecorder.starts) == 6
+    # The actor first, then the planner (SB3's own evaluation), each from the states a plain EvalCallback uses.
+    np.testing.assert_allclose(np.array(StartRecorder.starts[:3]), np.array(reference), atol=1e-6)
+    np.testing.assert_allclose(np.array(StartRecorder.starts[3:]), np.array(reference), atol=1e-6)
+
+
+def test_the_random_baseline_of_distill_benchmark_starts_where_the_evaluations_start(monkeypatch) -> None:
+    import pathlib
+    import sys
+
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from sb3_psmpc.compare import seeded_evaluation
+
+    monkeypatch.syspath_prepend(str(pathlib.Path(__file__).parent.parent / "benchmarks"))
+    import distill
+
+    def starts_of(run: object) -> list[np.ndarray]:
+        seen: list[np.ndarray] = []
+        predict = distill.UniformActions.predict
+
+        def recording(self, obs, state=None, episode_start=None, deterministic=False):
+            if episode_start is None or np.asarray(episode_start).any():
+                seen.append(np.array(obs).reshape(-1))
+            return predict(self, obs, state, episode_start, deterministic)
+
+        monkeypatch.setattr(distill.UniformActions, "predict", recording)
+        run()  # type: ignore[operator]
+        monkeypatch.setattr(distill.UniformActions, "predict", predict)
+        return seen
+
+    seed = 3
+    baseline = starts_of(lambda: distill.random_return("Pendulum-v1", episodes=3, seed=seed))
+    agent = distill.UniformActions(gym.make("Pendulum-v1").action_space)
+    harness = starts_of(lambda: seeded_evaluation(agent, make_vec_env("Pendulum-v1", n_envs=1), seed, 3))
+    assert len(baseline) == len(harness) == 3
+    np.testing.assert_allclose(np.array(baseline), np.array(harness), atol=1e-6)
+    sys.modules.pop("distill", None)

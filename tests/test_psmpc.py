@@ -93,6 +93,17 @@ def test_each_refit_logs_the_model_fit(tiny_kwargs) -> None:
     assert any("rollout/ep_rew_mean" in values for values in capture.dumps)
 
 
+def test_the_fit_that_ends_learn_is_logged_with_its_timestep(tiny_kwargs) -> None:
+    capture = CaptureLog()
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, **tiny_kwargs)
+    model.set_logger(Logger(folder=None, output_formats=[capture]))
+    model.learn(400)  # the budget ends with an episode: learn fits on it before returning
+    fits = [values for values in capture.dumps if "train/holdout_mse" in values]
+    assert model._n_updates == 3 and len(fits) == 3
+    # A CSV or JSON reader places each row by its time/total_timesteps (TensorBoard has the step either way).
+    assert [values.get("time/total_timesteps") for values in fits] == [200, 400, 400]
+
+
 def test_on_step_false_stops_training(tiny_kwargs) -> None:
     hooks = HookRecorder(stop_at=30)
     model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, **tiny_kwargs)
