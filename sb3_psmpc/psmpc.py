@@ -19,7 +19,7 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from gymnasium.wrappers import FlattenObservation
-from stable_baselines3.common.base_class import BaseAlgorithm, maybe_make_env
+from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.preprocessing import is_image_space
@@ -49,6 +49,13 @@ def _env_id(env: GymEnv | str | None) -> str | None:
     else:
         spec = getattr(getattr(env, "unwrapped", env), "spec", None) or getattr(env, "spec", None)
     return getattr(spec, "id", None)
+
+
+def _make_env(env_id: str) -> gym.Env:
+    """``gym.make``, registering our own ``sb3_psmpc/`` envs first, so that their ids work like gymnasium's."""
+    if env_id.startswith("sb3_psmpc/"):
+        import sb3_psmpc.envs  # noqa: F401  (registers on import)
+    return gym.make(env_id)
 
 
 def _check_observation_space(space: spaces.Space) -> None:
@@ -203,7 +210,7 @@ class PSMPC(BaseAlgorithm):
         self._goal_reward_fn: GoalEnvReward | None = None
         env_id = _env_id(env)
         if isinstance(env, str) and _init_setup_model:
-            env = gym.make(env)
+            env = _make_env(env)
         if isinstance(env, gym.Env) and is_goal_space(env.observation_space):
             # GoalEnv: the model sees the flattened Dict; the planner scores predicted achieved goals with the
             # env's own compute_reward.
@@ -655,7 +662,7 @@ class PSMPC(BaseAlgorithm):
         with th.no_grad():
             predicted = spec.reward_fn(*(th.as_tensor(x) for x in (data.obs, data.actions, data.next_obs))).numpy()
         error = np.abs(predicted - data.rewards)
-        if spec.note == "exact":
+        if spec.exact:
             bad, size = error.max() > 1e-4 * (1.0 + np.abs(data.rewards).max()), f"max |difference| {error.max():.4g}"
         else:  # tests/test_rewards.py: mean error up to ~0.3 of the rewards' std, correlation >= 0.95
             spread = float(data.rewards.std())
@@ -852,7 +859,7 @@ class PSMPC(BaseAlgorithm):
         flattened, as in the constructor.
         """
         if isinstance(env, str):
-            env = maybe_make_env(env, verbose=0)
+            env = _make_env(env)
         goal_env = None
         if isinstance(env, gym.Env) and is_goal_space(env.observation_space):
             goal_env, env = env, FlattenObservation(env)

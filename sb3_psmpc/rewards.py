@@ -35,11 +35,16 @@ TransitionFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
 
 @dataclass(frozen=True)
 class RewardSpec:
-    """The reward and (optional) termination function of one env, and a note on how exact they are."""
+    """The reward and (optional) termination function of one env, and a note on how exact they are.
+
+    ``exact``: the env's own reward to float rounding. The first model fit checks the looked-up reward against the
+    rewards the env returned: strictly for an exact one, loosely (mean error, correlation) for an approximate one.
+    """
 
     reward_fn: TransitionFn
     termination_fn: TransitionFn | None = None
     note: str = "exact"
+    exact: bool = True
 
 
 # ---------------------------------------------------------------- classic control
@@ -167,10 +172,10 @@ REWARD_SPECS: dict[str, RewardSpec] = {
     "InvertedPendulum-v5": RewardSpec(inverted_pendulum_reward, inverted_pendulum_termination),
     "Reacher-v5": RewardSpec(reacher_reward, None),
     "Pusher-v5": RewardSpec(pusher_reward, None),
-    "HalfCheetah-v5": RewardSpec(half_cheetah_reward, None, _LOCOMOTION_NOTE),
-    "Hopper-v5": RewardSpec(hopper_reward, hopper_termination, _LOCOMOTION_NOTE),
-    "Walker2d-v5": RewardSpec(walker_reward, walker_termination, _LOCOMOTION_NOTE),
-    "Swimmer-v5": RewardSpec(swimmer_reward, None, _LOCOMOTION_NOTE),
+    "HalfCheetah-v5": RewardSpec(half_cheetah_reward, None, _LOCOMOTION_NOTE, exact=False),
+    "Hopper-v5": RewardSpec(hopper_reward, hopper_termination, _LOCOMOTION_NOTE, exact=False),
+    "Walker2d-v5": RewardSpec(walker_reward, walker_termination, _LOCOMOTION_NOTE, exact=False),
+    "Swimmer-v5": RewardSpec(swimmer_reward, None, _LOCOMOTION_NOTE, exact=False),
 }
 
 
@@ -190,9 +195,15 @@ def resolve_reward_fn(reward_fn: TransitionFn | str | None) -> TransitionFn | No
     return PLANNING_REWARDS[reward_fn]
 
 
-def register_reward(env_id: str, reward_fn: TransitionFn, termination_fn: TransitionFn | None = None, note: str = "") -> None:
-    """Make ``PSMPC`` plan with ``reward_fn`` (and ``termination_fn``) whenever it meets ``env_id``."""
-    REWARD_SPECS[env_id] = RewardSpec(reward_fn, termination_fn, note or "registered by user")
+def register_reward(
+    env_id: str, reward_fn: TransitionFn, termination_fn: TransitionFn | None = None, note: str = "", exact: bool = False
+) -> None:
+    """Make ``PSMPC`` plan with ``reward_fn`` (and ``termination_fn``) whenever it meets ``env_id``.
+
+    :param exact: ``reward_fn`` is the env's reward to float rounding, so the first fit checks it strictly; by default
+        it is checked as an approximation (see :class:`RewardSpec`)
+    """
+    REWARD_SPECS[env_id] = RewardSpec(reward_fn, termination_fn, note or "registered by user", exact)
 
 
 def get_reward_spec(env_id: str | None) -> RewardSpec | None:

@@ -68,6 +68,10 @@ def test_sysid_ridge_and_validation() -> None:
     assert fit_linear_dynamics(x_const, u_const, x_next, ridge=1e-3)[1].shape == (2, 1)
     with pytest.raises(ValueError):
         fit_linear_dynamics(x, u, x_next[:, :1])
+    bad = x.copy()
+    bad[3, 1] = np.nan
+    with pytest.raises(ValueError, match="NaN or inf"):
+        fit_linear_dynamics(bad, u, x_next)
 
 
 def test_expm_and_zoh_against_closed_forms() -> None:
@@ -157,6 +161,21 @@ def test_lqr_rejects_bad_problems() -> None:
         solve_discrete_are(np.eye(2), np.ones((2, 1)), np.eye(3), np.eye(1))
     with pytest.raises(ValueError):
         solve_discrete_are([[1.0]], [[1.0]], [[1.0]], [[1.0]], method="newton")  # type: ignore[arg-type]
+
+
+def test_lqr_refuses_a_wrongly_shaped_b_and_a_gain_that_does_not_stabilise() -> None:
+    a, b = np.eye(4) + 0.1 * np.eye(4, k=2), np.vstack([np.zeros((2, 2)), 0.1 * np.eye(2)])
+    k, _ = dlqr(a, b, np.eye(4), np.eye(2))
+    assert k.shape == (2, 4)
+    for wrong in (b.T, b.reshape(-1)):  # (2, 4) and (8,): reshaping them to (4, 2) would silently solve another system
+        with pytest.raises(ValueError, match="shape"):
+            dlqr(a, wrong, np.eye(4), np.eye(2))
+    k_vector, _ = dlqr([[1.0, 0.1], [0.0, 1.0]], [0.0, 0.1], np.eye(2), [[1.0]])  # a 1-D B of length n: one input
+    assert k_vector.shape == (1, 2)
+    # Q = 0 on an unstable system: (Q^1/2, A) is not detectable and the iteration stays at P = 0, K = 0. The
+    # stabilising solution (P = 1.25) exists but is not what the iteration finds; K = 0 must not come back as it.
+    with pytest.raises(RuntimeError, match="stabilis"):
+        dlqr([[1.5]], [[1.0]], [[0.0]], [[1.0]])
 
 
 # ------------------------------------------------------------------------------------------------- PID

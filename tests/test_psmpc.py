@@ -241,6 +241,31 @@ def test_wrapped_env_reward_mismatch_warns(tiny_kwargs) -> None:
         PSMPC("MlpPolicy", "HalfCheetah-v5", seed=0, **tiny_kwargs).learn(60)  # approximate, within its tolerance
 
 
+def test_our_arm_gets_the_exact_reward_check_and_is_made_from_its_id_without_importing_envs(tiny_kwargs, tmp_path) -> None:
+    import subprocess
+    import sys
+    import warnings
+
+    # PSMPC (and load) take our env ids as they take gymnasium's, with no `import sb3_psmpc.envs` first: in a fresh
+    # interpreter, where nothing has registered them yet.
+    arm = "'sb3_psmpc/Arm7DoFReach-v0'"
+    for script in (
+        f"from sb3_psmpc import PSMPC; PSMPC('MlpPolicy', {arm}, ensemble_size=1, num_particles=1).save('arm.zip')",
+        f"from sb3_psmpc import PSMPC; PSMPC.load('arm.zip', env={arm})",
+    ):
+        done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=tmp_path, timeout=120)
+        assert done.returncode == 0, done.stderr[-2000:]
+    model = PSMPC("MlpPolicy", "sb3_psmpc/Arm7DoFReach-v0", seed=0, **tiny_kwargs)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", message=".*does not reproduce the rewards.*")
+        model.learn(60)
+    # Twice the control cost: off by ~0.02 a step against a reward std of ~0.3. The approximate (locomotion)
+    # check lets that through; the arm's reward is exact, so it must not.
+    heavier = gym.make("sb3_psmpc/Arm7DoFReach-v0", ctrl_cost_weight=0.02)
+    with pytest.warns(UserWarning, match="does not reproduce the rewards"):
+        PSMPC("MlpPolicy", heavier, seed=0, **tiny_kwargs).learn(60)
+
+
 def test_save_load_roundtrip_identical_actions_and_continue(tiny_kwargs, tmp_path) -> None:
     env = make_vec_env("Pendulum-v1", n_envs=1, seed=0)
     model = PSMPC("MlpPolicy", env, seed=0, **tiny_kwargs)

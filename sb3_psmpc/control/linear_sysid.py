@@ -34,6 +34,10 @@ def fit_linear_dynamics(
     y = np.asarray(next_states, dtype=np.float64)
     if x.ndim != 2 or u.ndim != 2 or y.shape != x.shape or u.shape[0] != x.shape[0]:
         raise ValueError(f"expected states (N, n), actions (N, m), next_states (N, n); got {x.shape}, {u.shape}, {y.shape}")
+    for name, array in (("states", x), ("actions", u), ("next_states", y)):
+        if not np.isfinite(array).all():
+            rows = np.flatnonzero(~np.isfinite(array).all(axis=1))
+            raise ValueError(f"NaN or inf in {name} at rows {rows[:10].tolist()}: drop those transitions before fitting")
     if ridge < 0.0:
         raise ValueError(f"ridge must be >= 0, got {ridge}")
     n = x.shape[1]

@@ -22,7 +22,13 @@ def _check(
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
     a_arr = np.atleast_2d(np.asarray(a, dtype=np.float64))
     b_arr = np.asarray(b, dtype=np.float64)
-    b_arr = b_arr.reshape(a_arr.shape[0], -1)
+    n_states = a_arr.shape[0]
+    # Only a vector of length n is reshaped (one input); any other shape that merely has n * m entries (B^T, a
+    # flattened B) would silently be another system.
+    if b_arr.ndim == 1 and b_arr.shape[0] == n_states:
+        b_arr = b_arr.reshape(n_states, 1)
+    elif b_arr.ndim != 2 or b_arr.shape[0] != n_states:
+        raise ValueError(f"B must have shape (n, m) = ({n_states}, m) for A of shape {a_arr.shape}, got shape {b_arr.shape}")
     q_arr = np.atleast_2d(np.asarray(q, dtype=np.float64))
     r_arr = np.atleast_2d(np.asarray(r, dtype=np.float64))
     n, m = b_arr.shape
@@ -88,7 +94,8 @@ def solve_discrete_are(
     :param tol: stop when the relative change of ``P`` between iterations drops below this.
     :param max_iter: iteration cap (default 100 for doubling, 100000 for the fixed point).
     :return: ``P``, shape (n, n), symmetric.
-    :raises RuntimeError: if the iteration diverges or does not converge within ``max_iter``.
+    :raises RuntimeError: if the iteration diverges, does not converge within ``max_iter``, or converges to a
+        solution whose gain does not stabilise the system (``(Q^{1/2}, A)`` not detectable).
     """
     a_arr, b_arr, q_arr, r_arr = _check(a, b, q, r)
     if method not in ("doubling", "fixed_point"):
@@ -101,6 +108,14 @@ def solve_discrete_are(
             p = _doubling(a_arr, b_arr, q_arr, r_arr, tol, 100 if max_iter is None else max_iter)
     if p is None:
         raise RuntimeError(f"Riccati {method} iteration did not converge; is (A, B) stabilisable and (Q, A) detectable?")
+    # Without detectability the iteration can converge to a non-stabilising solution (A = 1.5, Q = 0: P = 0, K = 0).
+    gain = np.linalg.solve(r_arr + b_arr.T @ p @ b_arr, b_arr.T @ p @ a_arr)
+    radius = float(np.abs(np.linalg.eigvals(a_arr - b_arr @ gain)).max())
+    if radius >= 1.0:
+        raise RuntimeError(
+            f"The Riccati solution found does not stabilise the system (closed-loop spectral radius {radius:.4g} >= 1): "
+            "(Q^1/2, A) is probably not detectable; give Q weight on the unstable modes"
+        )
     return p
 
 

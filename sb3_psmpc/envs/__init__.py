@@ -43,8 +43,8 @@ def _register_rewards() -> None:
     # Our envs' rewards are exact batched torch functions: tell the planner about them by env id.
     from sb3_psmpc.rewards import register_reward
 
-    register_reward(ARM_REACH_ID, arm_reward, None, "exact: batched forward kinematics in torch")
-    register_reward(POINT_MASS_ID, point_mass_reward, None, "exact")
+    register_reward(ARM_REACH_ID, arm_reward, None, "exact: batched forward kinematics in torch", exact=True)
+    register_reward(POINT_MASS_ID, point_mass_reward, None, "exact", exact=True)
 
 
 _register_rewards()
