@@ -90,6 +90,27 @@ class PlanningWeights:
         self.max_var = self.max_logvar.exp()
 
 
+def check_fit_options(
+    loss_type: str,
+    selection: str,
+    holdout_ratio: float,
+    patience: int,
+    loss_name: str = "loss_type",
+    selection_name: str = "selection",
+) -> None:
+    """The refit's settings, checked where a user gives them (``PSMPC``, with its argument names) and in ``fit``."""
+    if loss_type not in LOSS_TYPES:
+        raise ValueError(f"{loss_name} must be 'nll' or 'mse', got {loss_type!r}")
+    if selection not in HOLDOUT_SELECTIONS:
+        raise ValueError(f"{selection_name} must be 'mse' or 'nll', got {selection!r}")
+    if selection == "nll" and loss_type != "nll":
+        raise ValueError(f"{selection_name}='nll' needs {loss_name}='nll': an MSE fit trains no variance to score with")
+    if not 0.0 <= holdout_ratio < 1.0:
+        raise ValueError(f"holdout_ratio must be in [0, 1) (transitions must be left to train on), got {holdout_ratio}")
+    if isinstance(patience, bool) or not isinstance(patience, (int, np.integer)) or patience < 1:
+        raise ValueError(f"patience must be an int >= 1 (epochs without improvement before stopping), got {patience!r}")
+
+
 class ProbabilisticEnsemble(nn.Module):
     """``M`` Gaussian MLPs ``N(mu, sigma^2 | x, u)`` over the state delta, evaluated in one batched pass.
 
@@ -194,7 +215,9 @@ class ProbabilisticEnsemble(nn.Module):
         return mean, self._bound_logvar(raw_logvar, self.max_logvar, self.min_logvar)
 
     def normalize(self, obs: th.Tensor, action: th.Tensor) -> th.Tensor:
-        return (th.cat([obs, action], dim=-1) - self.input_mean) / self.input_std
+        # In the weights' dtype: float64 inputs (as numpy gives them) would otherwise promote and fail in baddbmm.
+        inputs = th.cat([obs, action], dim=-1).to(self.input_mean.dtype)
+        return (inputs - self.input_mean) / self.input_std
 
     def predict(self, obs: th.Tensor, action: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """Every member's Gaussian of the raw delta (and reward) for the same rows: ``(N, obs)``, ``(N, act)`` ->
@@ -405,12 +428,16 @@ class ProbabilisticEnsemble(nn.Module):
         :param standardize_targets: train on per-dim standardised targets (folded back exactly for planning);
             ``False`` trains on raw deltas (mean 0 / std 1 in the target normaliser)
         """
-        if loss_type not in LOSS_TYPES:
-            raise ValueError(f"loss_type must be 'nll' or 'mse', got {loss_type!r}")
-        if selection not in HOLDOUT_SELECTIONS:
-            raise ValueError(f"selection must be 'mse' or 'nll', got {selection!r}")
+        check_fit_options(loss_type, selection, holdout_ratio, patience)
         if self.learn_reward and rewards is None:
             raise ValueError("This ensemble learns the reward, so fit() needs rewards")
+        named = {"obs": obs, "actions": actions, "next_obs": next_obs, **({"rewards": rewards} if rewards is not None else {})}
+        for name, array in named.items():
+            finite = np.isfinite(np.asarray(array)).reshape(len(array), -1).all(axis=1)
+            if not finite.all():
+                # One NaN would make the normaliser, then every weight, NaN; the data is at fault, so say where.
+                rows = np.flatnonzero(~finite)[:10].tolist()
+                raise ValueError(f"NaN or inf in {name} at rows {rows}: refusing to fit on it")
         start = time.perf_counter()
         rng = rng if rng is not None else np.random.default_rng()
         device = self.input_mean.device
@@ -509,6 +536,8 @@ class ProbabilisticEnsemble(nn.Module):
             sq_err = (mean - raw_out) ** 2
             mse = float(sq_err.mean())
             nll = float((self._nll_terms(logvar, sq_err) + 0.5 * math.log(2 * math.pi)).mean())
+            if loss_type == "mse":
+                nll = math.nan  # the variance head was never trained: its NLL would describe random weights
             epistemic = float(mean.std(dim=0, unbiased=False).mean()) if self.ensemble_size > 1 else 0.0
             aleatoric = float(th.exp(0.5 * logvar).mean()) if self.learns_variance else 0.0
         return FitReport(

@@ -29,7 +29,7 @@ from stable_baselines3.common.utils import safe_mean
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_psmpc.buffers import LabelChunk, TransitionBuffer, Transitions
-from sb3_psmpc.dynamics import HOLDOUT_SELECTIONS, LOSS_TYPES, MIN_FIT_TRANSITIONS
+from sb3_psmpc.dynamics import MIN_FIT_TRANSITIONS, check_fit_options
 from sb3_psmpc.policies import LABEL_WARM_STARTS, ActorPolicy, MPCPolicy, PlanState
 from sb3_psmpc.rewards import GoalEnvReward, get_reward_spec, goal_layout, is_goal_space, resolve_reward_fn
 
@@ -251,8 +251,7 @@ class PSMPC(BaseAlgorithm):
                 raise ValueError(f"{name} must be an int >= 1, got {value!r}")
         if exploration not in EXPLORATIONS:
             raise ValueError(f"exploration must be one of {EXPLORATIONS}, got {exploration!r}")
-        if model_loss not in LOSS_TYPES:
-            raise ValueError(f"model_loss must be 'nll' or 'mse', got {model_loss!r}")
+        check_fit_options(model_loss, model_selection, holdout_ratio, patience, "model_loss", "model_selection")
         self.ensemble_size = ensemble_size
         self.horizon = horizon
         self.population_size = population_size
@@ -271,8 +270,6 @@ class PSMPC(BaseAlgorithm):
         self.patience = patience
         self.model_loss = model_loss
         self.bootstrap = bootstrap
-        if model_selection not in HOLDOUT_SELECTIONS:
-            raise ValueError(f"model_selection must be 'mse' or 'nll', got {model_selection!r}")
         self.model_selection = model_selection
         self.standardize_targets = standardize_targets
         self.buffer_size = buffer_size

@@ -96,6 +96,24 @@ def test_bad_option_values() -> None:
         PSMPC("MlpPolicy", "Pendulum-v1", propagation="fixed")
     with pytest.raises(ValueError, match="multiple of ensemble_size"):
         PSMPC("MlpPolicy", "Pendulum-v1", ensemble_size=3, num_particles=4)
+    # Found at construction, not at the first refit after learning_starts steps.
+    for ratio in (-0.1, 1.0, 1.5):
+        with pytest.raises(ValueError, match=r"holdout_ratio must be in \[0, 1\)"):
+            PSMPC("MlpPolicy", "Pendulum-v1", holdout_ratio=ratio)
+    for patience in (0, -1):
+        with pytest.raises(ValueError, match="patience must be an int >= 1"):
+            PSMPC("MlpPolicy", "Pendulum-v1", patience=patience)
+    # An MSE fit trains no variance: scoring its holdout by NLL would weigh errors by an untrained head.
+    with pytest.raises(ValueError, match="model_selection='nll' needs model_loss='nll'"):
+        PSMPC("MlpPolicy", "Pendulum-v1", model_loss="mse", model_selection="nll")
+
+
+def test_unknown_env_in_load_hyperparams_reads_plainly() -> None:
+    from sb3_psmpc import load_hyperparams
+
+    with pytest.raises(KeyError) as info:
+        load_hyperparams("NoSuchEnv-v0")
+    assert str(info.value).startswith("No psmpc hyperparameters for 'NoSuchEnv-v0'")  # not wrapped in quotes
 
 
 @pytest.fixture

@@ -215,3 +215,47 @@ def test_raw_targets_leave_the_target_normalizer_at_identity() -> None:
     th.testing.assert_close(raw.target_mean, th.zeros_like(raw.target_mean))
     th.testing.assert_close(raw.target_std, th.ones_like(raw.target_std))
     assert report.holdout_mse < 0.5 * float(((nxt - obs) ** 2).mean())  # and it still learns the deltas
+
+
+def _transitions(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    obs, act = rng.normal(size=(n, 3)), rng.normal(size=(n, 2))
+    return obs, act, obs + 0.1 * np.tanh(act @ np.ones((2, 3)))
+
+
+def test_fit_refuses_non_finite_data_and_bad_split_settings() -> None:
+    obs, act, next_obs = _transitions(200)
+    ens = ProbabilisticEnsemble(3, 2, ensemble_size=2, hidden_sizes=(16,))
+    for name, array in (("obs", obs), ("actions", act), ("next_obs", next_obs)):
+        bad = array.copy()
+        bad[7, 1] = np.inf if name == "next_obs" else np.nan
+        data = {"obs": obs, "actions": act, "next_obs": next_obs, name: bad}
+        with pytest.raises(ValueError, match=rf"NaN or inf in {name} at rows \[7\]"):
+            ens.fit(data["obs"], data["actions"], data["next_obs"], epochs=1)
+    assert not ens.fitted  # a refused fit leaves no NaN weights marked as fitted
+    for ratio in (-0.1, 1.0):
+        with pytest.raises(ValueError, match="holdout_ratio"):
+            ens.fit(obs, act, next_obs, epochs=1, holdout_ratio=ratio)
+    with pytest.raises(ValueError, match="patience"):
+        ens.fit(obs, act, next_obs, epochs=1, patience=0)
+    with pytest.raises(ValueError, match="selection='nll' needs loss_type='nll'"):
+        ens.fit(obs, act, next_obs, epochs=1, loss_type="mse", selection="nll")
+
+
+def test_an_mse_fit_reports_no_holdout_nll() -> None:
+    obs, act, next_obs = _transitions(200)
+    ens = ProbabilisticEnsemble(3, 2, ensemble_size=2, hidden_sizes=(16,))
+    report = ens.fit(obs, act, next_obs, epochs=3, loss_type="mse", rng=np.random.default_rng(0))
+    assert np.isfinite(report.holdout_mse) and np.isnan(report.holdout_nll)  # its variance head was never trained
+    report = ens.fit(obs, act, next_obs, epochs=3, loss_type="nll", rng=np.random.default_rng(0))
+    assert np.isfinite(report.holdout_nll)
+
+
+def test_predict_takes_float64_tensors() -> None:
+    obs, act, next_obs = _transitions(200)
+    ens = ProbabilisticEnsemble(3, 2, ensemble_size=2, hidden_sizes=(16,))
+    ens.fit(obs, act, next_obs, epochs=2, rng=np.random.default_rng(0))
+    mean64, logvar64 = ens.predict(th.as_tensor(obs[:5]), th.as_tensor(act[:5]))  # float64, as numpy gives them
+    mean32, logvar32 = ens.predict(th.as_tensor(obs[:5], dtype=th.float32), th.as_tensor(act[:5], dtype=th.float32))
+    th.testing.assert_close(mean64, mean32)
+    th.testing.assert_close(logvar64, logvar32)

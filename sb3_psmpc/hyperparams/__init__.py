@@ -23,6 +23,13 @@ def available_envs(algo: str = "psmpc") -> list[str]:
     return sorted(_read(algo))
 
 
+class UnknownEnvError(KeyError):
+    """A ``KeyError`` (what a missing key raises) whose message prints as written, not in quotes."""
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else ""
+
+
 def load_hyperparams(env_id: str, algo: str = "psmpc", with_meta: bool = False) -> dict[str, Any]:
     """Constructor kwargs of ``PSMPC`` for ``env_id`` from ``psmpc.yml``.
 
@@ -31,7 +38,7 @@ def load_hyperparams(env_id: str, algo: str = "psmpc", with_meta: bool = False) 
     """
     table = _read(algo)
     if env_id not in table:
-        raise KeyError(f"No {algo} hyperparameters for {env_id!r}; available: {sorted(table)}")
+        raise UnknownEnvError(f"No {algo} hyperparameters for {env_id!r}; available: {sorted(table)}")
     entry = dict(table[env_id])
     if with_meta:
         return entry
