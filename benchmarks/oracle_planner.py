@@ -59,31 +59,48 @@ class SimulatorPlanner:
         self.mean: th.Tensor | None = None
         self.kept: th.Tensor | None = None  # iCEM's elites carried from one call to the next, as PSMPC does
         self.generator = th.Generator().manual_seed(0)
+        self.obs_now: th.Tensor | None = None  # set by predict: what the env observes now
 
-    def _observations(self, states: np.ndarray) -> np.ndarray:
-        """The env's observation of each full-physics state: set it in a scratch MjData and call ``_get_obs``."""
+    def _observations(self, states: np.ndarray, before_last_substep: np.ndarray) -> np.ndarray:
+        """The env's observation after each env step, from its full-physics state and the state one substep earlier.
+
+        After ``mj_step`` the joint state is the new one, but body positions (``xpos``, which ``get_body_com``
+        reads) were computed at the start of the last substep: the env observes that mix, and so must this.
+        """
         real_data = self.env.data
         out = []
         try:
             self.env.data = self.scratch  # _get_obs reads self.data
-            for state in states:
-                mujoco.mj_setState(self.model, self.scratch, state, self.spec)
-                mujoco.mj_kinematics(self.model, self.scratch)  # positions are all _get_obs reads here
+            for state, earlier in zip(states, before_last_substep):
+                mujoco.mj_setState(self.model, self.scratch, earlier, self.spec)
+                mujoco.mj_kinematics(self.model, self.scratch)  # body positions, as of the last substep's start
+                mujoco.mj_setState(self.model, self.scratch, state, self.spec)  # qpos, qvel; xpos left as it is
                 out.append(self.env._get_obs())
         finally:
             self.env.data = real_data
         return np.asarray(out, dtype=np.float32)
 
-    def _objective(self, samples: th.Tensor) -> th.Tensor:
-        _, population, horizon, act_dim = samples.shape
+    def rollout_observations(self, samples: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """``(obs, next_obs)`` of each step of each candidate ``samples[0]`` (``(P, H, A)``), simulated from now."""
+        _, population, horizon, _ = samples.shape
         start = np.empty(mujoco.mj_stateSize(self.model, self.spec))
         mujoco.mj_getState(self.model, self.env.data, start, self.spec)
         controls = np.repeat(samples[0].numpy().astype(np.float64), self.frame_skip, axis=1)
         states, _ = rollout.rollout(self.model, self.scratch, start[None], controls)
-        states = states[:, self.frame_skip - 1 :: self.frame_skip]  # (P, H, nstate): the state after each env step
-        obs_now = th.as_tensor(self._observations(start[None]))
-        next_obs = th.as_tensor(self._observations(states.reshape(population * horizon, -1))).view(population, horizon, -1)
-        obs = th.cat([obs_now.expand(population, 1, -1), next_obs[:, :-1]], dim=1)
+        # Every substep's state, the start first: env step t ends at substep (t + 1) * frame_skip.
+        substeps = np.concatenate([np.broadcast_to(start, (population, 1, start.size)), states], axis=1)
+        after = substeps[:, self.frame_skip :: self.frame_skip]
+        before_last = substeps[:, self.frame_skip - 1 : horizon * self.frame_skip : self.frame_skip]
+        flat = population * horizon
+        next_obs = th.as_tensor(self._observations(after.reshape(flat, -1), before_last.reshape(flat, -1)))
+        next_obs = next_obs.view(population, horizon, -1)
+        assert self.obs_now is not None
+        obs = th.cat([self.obs_now.expand(population, 1, -1), next_obs[:, :-1]], dim=1)
+        return obs, next_obs
+
+    def _objective(self, samples: th.Tensor) -> th.Tensor:
+        _, population, horizon, _ = samples.shape
+        obs, next_obs = self.rollout_observations(samples)
         total = th.zeros(population)
         alive = th.ones(population, dtype=th.bool)
         for t in range(horizon):
@@ -94,6 +111,7 @@ class SimulatorPlanner:
         return total[None]
 
     def predict(self, obs, state=None, episode_start=None, deterministic=True):  # type: ignore[no-untyped-def]
+        self.obs_now = th.as_tensor(np.asarray(obs, dtype=np.float32)).reshape(1, -1)  # the env's own observation
         planner = self.planner
         if self.mean is None or (episode_start is not None and bool(episode_start[0])):
             self.mean, self.kept = planner.initial_mean(1), None
@@ -126,9 +144,9 @@ def main(argv: list[str] | None = None) -> None:
         planner = SimulatorPlanner(
             env, name, int(population), int(elites), int(iterations), int(horizon), args.reward, args.optimizer_kwargs
         )
-        env.reset(seed=args.seed)
         began = time.perf_counter()
-        results = [deterministic_episode(planner, env) for _ in range(args.episodes)]
+        seeds = [args.seed] + [None] * (args.episodes - 1)  # the harness's start states, first one seeded
+        results = [deterministic_episode(planner, env, seed=seed) for seed in seeds]
         returns = [round(r.episode_return, 2) for r in results]
         parts = {k: round(float(np.mean([r.reward_parts.get(k, 0.0) for r in results])), 2) for k in results[0].reward_parts}
         seconds = (time.perf_counter() - began) / sum(r.steps for r in results)

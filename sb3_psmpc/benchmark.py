@@ -394,7 +394,7 @@ def bench_planner(
         "plan_s_all": plan_times,
         "model_calls_per_plan": len(shapes),
         "rows_per_call": sorted({s[0] * s[1] for s in shapes}),
-        "call_shape": list(shapes[0]),
+        "call_shape": list(shapes[-1]),  # the later steps' calls (the first predicts each candidate once)
         "evals_per_plan": evals_per_call,
         "evals_per_s": evals_per_call / t_plan,
         "peak_mem_mib": float("nan"),  # filled in by plan_peak_memory after all timings
@@ -404,7 +404,8 @@ def bench_planner(
         t_roof = statistics.median(times)
         row[f"roofline_{key}_s"] = t_roof
         row[f"roofline_{key}_evals_per_s"] = roofs[key].rows / t_roof
-        # Same rows in both, so the throughput ratio is the time ratio.
+        # Same rows computed in both (model_evaluations counts them as the roofline does): the time ratio is the
+        # throughput ratio.
         row[f"fraction_of_{key}_roofline"] = t_roof / t_plan
     if dtype != th.float32:
         row.update({f"accuracy_{k}": v for k, v in return_accuracy(cfg, ens, dtype, seed).items()})

@@ -98,17 +98,23 @@ class EpisodeResult:
 
 
 def deterministic_episode(
-    model: Any, env: Any, on_step: Callable[[np.ndarray, np.ndarray, np.ndarray, bool], None] | None = None
+    model: Any,
+    env: Any,
+    on_step: Callable[[np.ndarray, np.ndarray, np.ndarray, bool], None] | None = None,
+    seed: int | None = None,
 ) -> EpisodeResult:
     """Run one deterministic episode of ``model`` on a (non-vectorised) gymnasium ``env``, from its next reset.
 
     ``episode_start`` is passed as SB3's ``evaluate_policy`` passes it, so the planner starts each episode with a
-    fresh plan; the env is reset here without a seed (seed it once beforehand for a reproducible sequence).
+    fresh plan.
 
     :param on_step: called after every step with ``(obs, action, next_obs, terminated)``, e.g. to check a model's
         predictions along the way
+    :param seed: of this episode's reset. The harness's evaluation seeds its first episode's reset and leaves the
+        next ones unseeded: pass ``seed`` to the first call of a sequence, ``None`` to the others, to play the same
+        start states
     """
-    obs, _ = env.reset()
+    obs, _ = env.reset(seed=seed)
     state, start, done = None, True, False
     total, steps, info = 0.0, 0, {}
     parts: dict[str, float] = {}
@@ -176,18 +182,19 @@ class TimedEvalCallback(BaseCallback):
         self.rows = rows
         self.eval_seconds = 0.0
         self.start = 0.0
+        self._deferred: int | None = None  # env steps of an evaluation due, waiting for the refit before it
 
     def _on_training_start(self) -> None:
         self.start = time.perf_counter()
 
-    def _evaluate_one(self, policy: Any, algo: str, train_seconds: float, log_key: str) -> None:
+    def _evaluate_one(self, policy: Any, algo: str, train_seconds: float, log_key: str, timesteps: int) -> None:
         returns = seeded_evaluation(policy, self.eval_env, self.spec.seed, self.spec.n_eval_episodes)
         self.rows.append(
             EvalRow(
                 algo,
                 self.spec.env_id,
                 self.spec.seed,
-                self.num_timesteps,
+                timesteps,
                 round(train_seconds, 3),
                 float(np.mean(returns)),
                 float(np.std(returns)),
@@ -197,23 +204,37 @@ class TimedEvalCallback(BaseCallback):
         if self.spec.progress_csv:
             write_csv(self.rows[-1:], self.spec.progress_csv, append=True)
 
-    def evaluate(self) -> None:
+    def evaluate(self, timesteps: int | None = None) -> None:
+        """Evaluate now, recorded at ``timesteps`` env steps (default: the model's count)."""
+        self._deferred = None
+        timesteps = self.model.num_timesteps if timesteps is None else timesteps
         began = time.perf_counter()
         train_seconds = began - self.start - self.eval_seconds
         actor = getattr(self.model, "actor", None)
         if self.spec.algo == "psmpc-actor" and actor is not None:
-            self._evaluate_one(self.model.policy, "psmpc-actor/planner", train_seconds, "eval/mean_reward")
-            self._evaluate_one(actor, "psmpc-actor", train_seconds, "eval/actor_mean_reward")
+            self._evaluate_one(self.model.policy, "psmpc-actor/planner", train_seconds, "eval/mean_reward", timesteps)
+            self._evaluate_one(actor, "psmpc-actor", train_seconds, "eval/actor_mean_reward", timesteps)
         else:
-            self._evaluate_one(self.model, self.spec.algo, train_seconds, "eval/mean_reward")
+            self._evaluate_one(self.model, self.spec.algo, train_seconds, "eval/mean_reward", timesteps)
         self.eval_seconds += time.perf_counter() - began
 
     def _on_step(self) -> bool:
-        # The budget's own evaluation waits until learn() returns (run_one): on the last step a PSMPC episode has
-        # ended but its refit and actor fit have not run yet, so scoring here would score the model before them.
+        if self._deferred is not None:
+            self.evaluate(self._deferred)  # no refit came since: the model is still the one of that step
+        # The budget's own evaluation waits until learn() returns (run_one), after learn's last fit.
         if self.spec.eval_freq > 0 and self.n_calls % self.spec.eval_freq == 0 and self.num_timesteps < self.spec.budget:
-            self.evaluate()
+            if hasattr(self.model, "_refit_due"):
+                # PSMPC/MPC: the callback runs before the step's transition is stored, so an episode that ends here
+                # has not been fitted on yet; its refit comes before the next action, and the evaluation after it.
+                self._deferred = self.num_timesteps
+            else:
+                self.evaluate()
         return True
+
+    def _on_rollout_start(self) -> None:
+        # PSMPC calls this right after each refit (and at the start of learn).
+        if self._deferred is not None:
+            self.evaluate(self._deferred)
 
 
 def run_one(spec: RunSpec) -> list[EvalRow]:

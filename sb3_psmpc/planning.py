@@ -188,6 +188,7 @@ class TrajectoryEvaluator:
         copies = act_dst.shape[-2]  # a candidate's particles per group: the axis its action is broadcast over
         distinct = group_rows // copies
 
+        computed_rows = 0
         for t in range(horizon):
             actions_t = action_sequences[:, :, t, :]
             if mode == "fixed":
@@ -200,6 +201,7 @@ class TrajectoryEvaluator:
             obs_in.copy_(state)
             if mode == "expectation":
                 mean, _ = ens.rollout_mean_std(pw, inputs.expand(n_groups, -1, -1))
+                computed_rows += n_groups * rows
                 mean = mean.mean(dim=0, keepdim=True)
                 th.add(state, mean[..., :obs_dim], out=next_state)
             else:
@@ -209,6 +211,7 @@ class TrajectoryEvaluator:
                 else:
                     model_in, grouped = inputs, (n_rows_groups, group_rows, 1, obs_dim)
                 mean, std = ens.rollout_mean_std(pw, model_in)
+                computed_rows += model_in.shape[0] * model_in.shape[1]
                 # (G, rows predicted, 1, out): broadcast over the copies that were not predicted.
                 mean, std = mean.unsqueeze(2).expand(*grouped[:3], -1), std.unsqueeze(2)
                 # next = state + mean + std * noise (a model fitted by MSE has no variance: the mean alone)
@@ -231,7 +234,8 @@ class TrajectoryEvaluator:
                 done = self._check_reward(self.termination_fn(flat_obs, flat_act, flat_next), rows, "termination_fn")
                 alive = alive & ~done.reshape(alive.shape).bool()
             state, next_state = next_state, state
-        self.model_evaluations += rows * horizon * (n_groups if mode == "expectation" else 1)
+        # Rows the model computed (the first step's shared inputs once), as the planner benchmark's roofline counts them.
+        self.model_evaluations += computed_rows
 
         returns = th.nan_to_num(returns, nan=-1e10, posinf=-1e10, neginf=-1e10)
         if mode == "fixed":

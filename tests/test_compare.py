@@ -8,7 +8,7 @@ import os
 import numpy as np
 import pytest
 
-from sb3_psmpc.compare import RunSpec, main, read_csv, run_many, summarize
+from sb3_psmpc.compare import RunSpec, main, read_csv, run_many, run_one, summarize
 
 TINY = {
     "horizon": 4,
@@ -141,16 +141,16 @@ def test_the_budget_is_evaluated_after_learns_last_update(monkeypatch) -> None:
     seen: list[tuple[int, int]] = []
     evaluate = compare.TimedEvalCallback.evaluate
 
-    def recording_evaluate(self) -> None:
+    def recording_evaluate(self, timesteps=None) -> None:
         seen.append((self.model.num_timesteps, self.model._n_updates))
-        evaluate(self)
+        evaluate(self, timesteps)
 
     monkeypatch.setattr(compare.TimedEvalCallback, "evaluate", recording_evaluate)
     # learning_starts 200 = one random episode, fitted when it ends; the MPC episode ending at 400 is fitted too.
     spec = RunSpec("psmpc", "Pendulum-v1", 0, 400, 200, 1, {**TINY, "learning_starts": 200, "train_freq": 1})
     rows = compare.run_one(spec)
     assert [r.timesteps for r in rows] == [200, 400]
-    assert seen == [(200, 0), (400, 2)]  # mid-run: before the episode's fit; the budget: after the last one
+    assert seen == [(200, 1), (400, 2)]  # each after the fit on the episode that ended there
 
 
 def test_every_evaluation_starts_from_the_same_states() -> None:
@@ -161,3 +161,56 @@ def test_every_evaluation_starts_from_the_same_states() -> None:
     rows = compare.run_one(spec)
     assert [r.timesteps for r in rows] == [200, 400]
     assert rows[0].eval_mean == rows[1].eval_mean and rows[0].eval_std == rows[1].eval_std
+
+
+def test_a_mid_run_evaluation_scores_the_model_refit_on_the_episode_that_just_ended(monkeypatch) -> None:
+    import sb3_psmpc.compare as compare
+
+    seen: list[tuple[int, int]] = []  # (env steps, model fits) at each evaluation
+    evaluate = compare.seeded_evaluation
+
+    def recording(policy, eval_env, seed, n_eval_episodes):
+        seen.append((policy.num_timesteps, policy._n_updates))
+        return evaluate(policy, eval_env, seed, n_eval_episodes)
+
+    monkeypatch.setattr(compare, "seeded_evaluation", recording)
+    # Pendulum's episodes are 200 steps: the fit at learning_starts (20), then a refit after each episode. The
+    # evaluation at 200 must come after the refit on that episode, as the budget's own does.
+    rows = run_one(RunSpec("psmpc", "Pendulum-v1", 0, 400, 200, 1, TINY))
+    assert seen == [(200, 2), (400, 3)]
+    assert [r.timesteps for r in rows] == [200, 400]
+
+
+def test_the_oracle_planner_simulates_what_the_env_observes_from_the_harness_start_states(monkeypatch) -> None:
+    import pathlib
+
+    import gymnasium as gym
+    import torch as th
+
+    monkeypatch.syspath_prepend(str(pathlib.Path(__file__).parent.parent / "benchmarks"))
+    import oracle_planner
+
+    env = gym.make("Pusher-v5")
+    obs, _ = env.reset(seed=0)
+    planner = oracle_planner.SimulatorPlanner(env, "cem", 8, 2, 1, 5)
+    planner.obs_now = th.as_tensor(obs, dtype=th.float32).reshape(1, -1)
+    actions = th.rand(1, 1, 5, env.action_space.shape[0], generator=th.Generator().manual_seed(0)) * 4 - 2
+    predicted_obs, predicted_next = planner.rollout_observations(actions)
+    for t in range(5):
+        np.testing.assert_allclose(predicted_obs[0, t].numpy(), obs, atol=1e-5)
+        obs, *_ = env.step(actions[0, 0, t].numpy())
+        # Pusher observes body positions (fingertip, object), which mj_step leaves one substep behind the joints.
+        np.testing.assert_allclose(predicted_next[0, t].numpy(), obs, atol=1e-5)
+
+    # Its episodes start where the harness's evaluation starts: the first from reset(seed), the next ones unseeded.
+    from sb3_psmpc.compare import EpisodeResult
+
+    seeds: list[int | None] = []
+
+    def episode(model, env, on_step=None, seed=None):
+        seeds.append(seed)
+        return EpisodeResult(0.0, 1, {}, {})
+
+    monkeypatch.setattr(oracle_planner, "deterministic_episode", episode)
+    oracle_planner.main(["--env", "Pusher-v5", "--configs", "cem:8:2:1:3", "--episodes", "3", "--seed", "1000"])
+    assert seeds == [1000, None, None]

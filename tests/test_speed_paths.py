@@ -205,3 +205,25 @@ def test_benchmark_configs_time_the_optimizer_they_name() -> None:
     assert PLANNER_CONFIGS["yaml-halfcheetah"].optimizer == "cem"
     yaml = PLANNER_CONFIGS["yaml-halfcheetah"]
     assert isinstance(build_planner(yaml, make_ensemble(yaml), th.float32).optimizer, CEMOptimizer)
+
+
+@pytest.mark.parametrize("propagation", ["tsinf", "expectation", "fixed"])
+def test_model_evaluations_count_the_rows_the_model_computes(propagation: str) -> None:
+    """The planner benchmark divides evaluations by time for the planner and for its roofline: both must count the
+    same thing, the rows each model call computes (the first step predicts each candidate once)."""
+    from sb3_psmpc.benchmark import _record_model_calls
+
+    ens = small_ensemble()
+    n_envs, n_cand, horizon, particles = 2, 6, 4, 6
+    gen = th.Generator().manual_seed(0)
+    obs = th.randn(n_envs, OBS, generator=gen)
+    cand = th.rand(n_envs, n_cand, horizon, ACT, generator=gen) * 2 - 1
+    members = th.tensor([1, 0]) if propagation == "fixed" else None
+    ev = TrajectoryEvaluator(ens, half_cheetah_reward, None, particles, "tsinf" if propagation == "fixed" else propagation)
+    with th.inference_mode():
+        shapes = _record_model_calls(ens, lambda: ev.evaluate(obs, cand, members, th.Generator().manual_seed(1)))
+    computed = sum(shape[0] * shape[1] for shape in shapes)
+    assert ev.model_evaluations == computed
+    if propagation == "fixed":
+        # One member per env: all 6 particles of a candidate share its first input, so step 0 computes 2 x 6 rows.
+        assert computed == n_envs * n_cand + (horizon - 1) * n_envs * n_cand * particles
