@@ -106,7 +106,8 @@ HalfCheetah-v5:
   # chosen action by 1/7 of the planner's own seed noise (docs/benchmarks.md, sixth session). Not re-run in bf16.
   # CEM of this size scores 1,959 with a perfect model (benchmarks/oracle_planner.py), below PETS' 4,200 at 50k;
   # optimizer: icem at the same size scores 5,290-6,709 there, but PSMPC with it scored 700 / 650 at 20k against
-  # CEM's 713 / 1049 (seeds 0 / 1; no 50k run yet), so CEM stays (docs/paper.md, HalfCheetah, twelfth session).
+  # CEM's 713 / 1049 (seeds 0 / 1), and 1,085 at 50k (seed 0) against CEM's 1,434, so CEM stays (docs/paper.md,
+  # HalfCheetah, twelfth and thirteenth sessions).
   horizon: 15
   population_size: 200
   num_elites: 20
