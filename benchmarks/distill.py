@@ -27,16 +27,14 @@ BUDGETS = {"Pendulum-v1": 2_000, "InvertedPendulum-v5": 3_000, "Reacher-v5": 5_0
 
 
 class UniformActions:
-    """Acts like an SB3 model for :func:`~sb3_psmpc.compare.seeded_evaluation`, with uniformly random actions
-    drawn from (and seeded through) the action space."""
+    """Acts like an SB3 model for :func:`~sb3_psmpc.compare.seeded_evaluation` (a VecEnv: one action per env's
+    observation), with uniformly random actions drawn from (and seeded through) the action space."""
 
     def __init__(self, action_space: Any) -> None:
         self.action_space = action_space
 
     def predict(self, obs: Any, state: Any = None, episode_start: Any = None, deterministic: bool = False) -> tuple[Any, Any]:
-        if np.ndim(obs) > 1:  # a VecEnv's batch of observations: one action per env
-            return np.stack([self.action_space.sample() for _ in range(len(obs))]), state
-        return self.action_space.sample(), state
+        return np.stack([self.action_space.sample() for _ in range(len(obs))]), state
 
 
 def random_return(env_id: str, episodes: int = 10, seed: int = 0) -> float:
