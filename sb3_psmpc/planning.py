@@ -81,6 +81,10 @@ class TrajectoryEvaluator:
         :func:`auto_planning_dtype` of the device the weights are prepared on
     :param frozen_dims: observation dims that the dynamics cannot change (a GoalEnv's desired goal): copied from
         the state instead of predicted, so the goal does not drift with the model's noise over the horizon
+    :param risk_aversion: score a candidate by the mean minus this many standard deviations of its particles'
+        returns, not by the mean alone (0, the default, is PETS' Eq. 6). The spread holds the members' disagreement
+        (epistemic, under ``ts1``/``tsinf``) and the sampled noise (aleatoric): a pessimistic score keeps a strong
+        optimizer from choosing plans whose return only some members believe in
     """
 
     def __init__(
@@ -92,6 +96,7 @@ class TrajectoryEvaluator:
         propagation: str = "tsinf",
         dtype: th.dtype | None = th.float32,
         frozen_dims: list[int] | None = None,
+        risk_aversion: float = 0.0,
     ) -> None:
         if propagation not in PROPAGATIONS:
             raise ValueError(f"propagation must be one of {PROPAGATIONS}, got {propagation!r}")
@@ -109,6 +114,9 @@ class TrajectoryEvaluator:
         self.propagation = propagation
         self.dtype = dtype
         self.frozen_dims = list(frozen_dims) if frozen_dims else None
+        if not (math.isfinite(risk_aversion) and risk_aversion >= 0.0):
+            raise ValueError(f"risk_aversion must be a finite number >= 0, got {risk_aversion!r}")
+        self.risk_aversion = float(risk_aversion)
         self.model_evaluations = 0
 
     def prepare_weights(self, members: th.Tensor | None, device: th.device) -> PlanningWeights:
@@ -239,8 +247,14 @@ class TrajectoryEvaluator:
 
         returns = th.nan_to_num(returns, nan=-1e10, posinf=-1e10, neginf=-1e10)
         if mode == "fixed":
-            return returns.reshape(n_envs, n_cand, n_particles).mean(dim=-1)
-        return returns.reshape(returns.shape[0], n_envs, n_cand, -1).mean(dim=(0, 3))
+            per_particle = returns.reshape(n_envs, n_cand, n_particles)
+        else:
+            by_group = returns.reshape(returns.shape[0], n_envs, n_cand, -1)  # (G, E, N, particles per group)
+            per_particle = by_group.permute(1, 2, 0, 3).reshape(n_envs, n_cand, -1)
+        value = per_particle.mean(dim=-1)
+        if self.risk_aversion > 0.0 and per_particle.shape[-1] > 1:
+            value = value - self.risk_aversion * per_particle.std(dim=-1, unbiased=False)
+        return value
 
     def _shuffle_members(
         self, state: th.Tensor, returns: th.Tensor, alive: th.Tensor, n_envs: int, n_cand: int, generator: th.Generator | None
@@ -405,6 +419,9 @@ class ICEMOptimizer:
     :param keep_elites_fraction: fraction of elites carried to the next iteration, and shifted to the next call
     :param alpha: momentum of the mean/std refit
     :param init_std: initial std as a fraction of the half-range of the action bounds
+    :param act_on: ``"best"`` (iCEM's rule) acts on the best sequence scored in any iteration; ``"elite-mean"`` on
+        the mean of the last iteration's elites, as CEM does, which is steadier when the model ranks nearby
+        sequences poorly (docs/paper.md, HalfCheetah, fourteenth session)
     """
 
     def __init__(
@@ -417,9 +434,13 @@ class ICEMOptimizer:
         keep_elites_fraction: float = 0.3,
         alpha: float = 0.1,
         init_std: float = 0.5,
+        act_on: str = "best",
     ) -> None:
         if not 0 < num_elites <= population_size:
             raise ValueError(f"num_elites must be in (0, population_size={population_size}], got {num_elites}")
+        if act_on not in ("best", "elite-mean"):
+            raise ValueError(f"act_on must be 'best' or 'elite-mean', got {act_on!r}")
+        self.act_on = act_on
         self.population_size = population_size
         self.num_elites = num_elites
         self.iterations = iterations
@@ -482,7 +503,8 @@ class ICEMOptimizer:
         kept = elites[:, :n_keep]
         tail = low + (high - low) * th.rand(n_envs, kept.shape[1], 1, act_dim, generator=generator, device=device)
         shifted = th.cat([kept[:, :, 1:], tail], dim=2)
-        return PlanResult(solution=best_seq, next_mean=mean, kept_elites=shifted)
+        solution = best_seq if self.act_on == "best" else elites.mean(dim=1)
+        return PlanResult(solution=solution, next_mean=mean, kept_elites=shifted)
 
 
 class RandomShootingOptimizer:

@@ -65,6 +65,8 @@ class MPCPolicy(BasePolicy):
     :param frozen_obs_dims: observation dims the planner keeps fixed over the horizon (a GoalEnv's desired goal)
     :param actor_kwargs: arguments of the distilled :class:`ActorPolicy` (``net_arch``, ``learning_rate``, ...);
         ``None``: no actor (distillation off)
+    :param risk_aversion: score plans by the mean minus this many standard deviations of their particles' returns
+        (:class:`~sb3_psmpc.planning.TrajectoryEvaluator`); 0 is PETS' mean
     :param plan_with_actor: add the actor's own action sequence (:meth:`actor_plan`) to every CEM iteration's
         candidates, so the plan is never scored worse under the model than what the actor would do (TD-MPC2's
         policy prior); needs an actor
@@ -100,6 +102,7 @@ class MPCPolicy(BasePolicy):
         actor_kwargs: dict[str, Any] | None = None,
         frozen_obs_dims: list[int] | None = None,
         plan_with_actor: bool = False,
+        risk_aversion: float = 0.0,
     ) -> None:
         super().__init__(observation_space, action_space)
         if plan_with_actor and actor_kwargs is None:
@@ -138,8 +141,16 @@ class MPCPolicy(BasePolicy):
         self.register_buffer("action_low", th.as_tensor(action_space.low, dtype=th.float32), persistent=False)
         self.register_buffer("action_high", th.as_tensor(action_space.high, dtype=th.float32), persistent=False)
         self.frozen_obs_dims = list(frozen_obs_dims) if frozen_obs_dims else None
+        self.risk_aversion = risk_aversion
         self.evaluator = TrajectoryEvaluator(
-            self.ensemble, reward_fn, termination_fn, num_particles, propagation, _DTYPES[planning_dtype], self.frozen_obs_dims
+            self.ensemble,
+            reward_fn,
+            termination_fn,
+            num_particles,
+            propagation,
+            _DTYPES[planning_dtype],
+            self.frozen_obs_dims,
+            risk_aversion,
         )
         self.planner = Planner(
             self.evaluator,
@@ -182,6 +193,7 @@ class MPCPolicy(BasePolicy):
             actor_kwargs=self.actor_kwargs,
             frozen_obs_dims=self.frozen_obs_dims,
             plan_with_actor=self.plan_with_actor,
+            risk_aversion=self.risk_aversion,
         )
         return data
 

@@ -30,6 +30,7 @@ def quadratic_objective(target: th.Tensor):
     [
         (CEMOptimizer(population_size=300, num_elites=30, iterations=8), 0.05),
         (ICEMOptimizer(population_size=300, num_elites=30, iterations=8, beta=0.0), 0.05),
+        (ICEMOptimizer(population_size=300, num_elites=30, iterations=8, beta=0.0, act_on="elite-mean"), 0.05),
         (RandomShootingOptimizer(population_size=4000), 0.6),
     ],
 )
@@ -60,6 +61,29 @@ def test_a_proposal_competes_with_the_samples(optimizer) -> None:
     proposals = th.stack([target, target + 2.0])[None].expand(2, -1, -1, -1)  # the second leaves the bounds: clipped
     helped = optimizer.optimize(objective, init, LOW, HIGH, generator=th.Generator().manual_seed(1), proposals=proposals)
     th.testing.assert_close(helped.solution, target.expand(2, -1, -1))
+
+
+def test_icem_acting_on_the_elite_mean_is_steadier_under_a_noisy_objective() -> None:
+    """With scores as noisy as a learned model's, the best-scored sequence is a lucky draw, not the best one; the
+    elites' mean averages the noise out (why ``act_on="elite-mean"`` exists: docs/paper.md, HalfCheetah)."""
+    target = th.tensor([[0.3, -0.6], [0.5, 0.0], [-0.2, 0.9]])
+    clean = quadratic_objective(target)
+    noise_gen = th.Generator().manual_seed(7)
+
+    def noisy(samples: th.Tensor) -> th.Tensor:
+        return clean(samples) + 0.5 * th.randn(samples.shape[:2], generator=noise_gen)
+
+    errors = {}
+    for act_on in ("best", "elite-mean"):
+        optimizer = ICEMOptimizer(200, 20, 3, beta=0.0, act_on=act_on)
+        result = optimizer.optimize(noisy, th.zeros(64, 3, 2), LOW, HIGH, generator=th.Generator().manual_seed(1))
+        errors[act_on] = float(-clean(result.solution).mean())  # true cost, averaged over 64 problems
+    assert errors["elite-mean"] < 0.5 * errors["best"], errors
+
+
+def test_icem_refuses_an_unknown_act_on() -> None:
+    with pytest.raises(ValueError, match="act_on"):
+        ICEMOptimizer(10, 2, 2, act_on="median")
 
 
 def test_cem_respects_bounds_when_optimum_is_outside() -> None:
@@ -234,3 +258,28 @@ def test_weights_prepared_once_per_plan_give_the_same_returns(members: th.Tensor
         fresh = ev.evaluate(obs, acts, members, th.Generator().manual_seed(1))
         reused = ev.evaluate(obs, acts, members, th.Generator().manual_seed(1), prepared)
         th.testing.assert_close(reused, fresh, rtol=0, atol=0)
+
+
+def test_risk_aversion_scores_mean_minus_std_of_the_members_returns() -> None:
+    """With a deterministic model and one particle per member under tsinf, each particle's return is its member's:
+    the pessimistic score is their mean minus kappa times their std, and kappa 0 is the plain mean (Eq. 6)."""
+    th.manual_seed(0)
+    ens = ProbabilisticEnsemble(2, 1, ensemble_size=3, hidden_sizes=(8,))
+    ens.learns_variance.fill_(False)  # an MSE fit: no sampled noise, so each member's path is fixed
+    reward = lambda o, a, n: n[:, 0] - 0.1 * a[:, 0] ** 2  # noqa: E731
+    obs = th.tensor([[0.2, -0.4]])
+    acts = th.rand(1, 16, 4, 1, generator=th.Generator().manual_seed(1)) * 2 - 1
+    per_member = th.stack(
+        [TrajectoryEvaluator(ens, reward, None, 3, "tsinf").evaluate(obs, acts, th.tensor([m]))[0] for m in range(3)]
+    )
+    assert float(per_member.std(dim=0).min()) > 1e-3  # the members disagree: the test can tell the scores apart
+    for kappa in (0.0, 1.5):
+        scored = TrajectoryEvaluator(ens, reward, None, 3, "tsinf", risk_aversion=kappa).evaluate(obs, acts)[0]
+        expected = per_member.mean(dim=0) - kappa * per_member.std(dim=0, unbiased=False)
+        th.testing.assert_close(scored, expected, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("kappa", [-0.5, float("nan")])
+def test_risk_aversion_refuses_negative_or_nan(kappa: float) -> None:
+    with pytest.raises(ValueError, match="risk_aversion"):
+        TrajectoryEvaluator(constant_ensemble(), lambda o, a, n: o[:, 0], None, 2, "tsinf", risk_aversion=kappa)
