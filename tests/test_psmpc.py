@@ -290,6 +290,24 @@ def test_save_load_roundtrip_identical_actions_and_continue(tiny_kwargs, tmp_pat
     assert loaded.num_timesteps == 350
 
 
+def test_planner_options_of_policy_kwargs_survive_save_load(tiny_kwargs, tmp_path) -> None:
+    """risk_aversion and iCEM's act_on reach the evaluator and optimizer, and a loaded model plans with them."""
+    tiny_kwargs["policy_kwargs"].update(risk_aversion=0.5, optimizer_kwargs={"act_on": "elite-mean", "beta": 1.0})
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, optimizer="icem", **tiny_kwargs)
+    model.learn(60)  # fitted after 50 random steps, then planned with the options
+    path = tmp_path / "psmpc.zip"
+    model.save(path)
+    loaded = PSMPC.load(path)
+    for policy in (model.policy, loaded.policy):
+        assert policy.evaluator.risk_aversion == 0.5
+        assert policy.planner.optimizer.act_on == "elite-mean" and policy.planner.optimizer.beta == 1.0
+    obs = np.array([[0.3, -0.9, 0.4]], dtype=np.float32)
+    np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
+    plain = PSMPC.load(path, custom_objects={"policy_kwargs": {"net_arch": model.policy_kwargs["net_arch"]}})
+    assert plain.policy.evaluator.risk_aversion == 0.0  # the option is what changed the plan, not the load
+    assert not np.array_equal(plain.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
+
+
 def test_n_envs_batched_learning(tiny_kwargs) -> None:
     env = make_vec_env("Pendulum-v1", n_envs=2, seed=0)
     model = PSMPC("MlpPolicy", env, seed=0, **tiny_kwargs)
