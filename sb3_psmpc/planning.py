@@ -82,9 +82,10 @@ class TrajectoryEvaluator:
     :param frozen_dims: observation dims that the dynamics cannot change (a GoalEnv's desired goal): copied from
         the state instead of predicted, so the goal does not drift with the model's noise over the horizon
     :param risk_aversion: score a candidate by the mean minus this many standard deviations of its particles'
-        returns, not by the mean alone (0, the default, is PETS' Eq. 6). The spread holds the members' disagreement
-        (epistemic, under ``ts1``/``tsinf``) and the sampled noise (aleatoric): a pessimistic score keeps a strong
-        optimizer from choosing plans whose return only some members believe in
+        returns, not by the mean alone (0, the default, is PETS' Eq. 6). Under ``ts1``/``tsinf`` the spread holds the
+        members' disagreement (epistemic) and the sampled noise (aleatoric); with a Thompson member (PSMPC's training
+        episodes) only the sampled noise, which a model fitted by MSE does not have. Refused with ``expectation``,
+        whose one path has no spread
     """
 
     def __init__(
@@ -116,6 +117,8 @@ class TrajectoryEvaluator:
         self.frozen_dims = list(frozen_dims) if frozen_dims else None
         if not (math.isfinite(risk_aversion) and risk_aversion >= 0.0):
             raise ValueError(f"risk_aversion must be a finite number >= 0, got {risk_aversion!r}")
+        if risk_aversion > 0.0 and propagation == "expectation":
+            raise ValueError("risk_aversion needs a spread of particles; propagation='expectation' follows one path")
         self.risk_aversion = float(risk_aversion)
         self.model_evaluations = 0
 
@@ -248,13 +251,14 @@ class TrajectoryEvaluator:
         returns = th.nan_to_num(returns, nan=-1e10, posinf=-1e10, neginf=-1e10)
         if mode == "fixed":
             per_particle = returns.reshape(n_envs, n_cand, n_particles)
+            mean_return = per_particle.mean(dim=-1)
         else:
             by_group = returns.reshape(returns.shape[0], n_envs, n_cand, -1)  # (G, E, N, particles per group)
+            mean_return = by_group.mean(dim=(0, 3))
             per_particle = by_group.permute(1, 2, 0, 3).reshape(n_envs, n_cand, -1)
-        value = per_particle.mean(dim=-1)
-        if self.risk_aversion > 0.0 and per_particle.shape[-1] > 1:
-            value = value - self.risk_aversion * per_particle.std(dim=-1, unbiased=False)
-        return value
+        if self.risk_aversion == 0.0:
+            return mean_return
+        return mean_return - self.risk_aversion * per_particle.std(dim=-1, unbiased=False)
 
     def _shuffle_members(
         self, state: th.Tensor, returns: th.Tensor, alive: th.Tensor, n_envs: int, n_cand: int, generator: th.Generator | None

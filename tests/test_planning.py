@@ -267,19 +267,18 @@ def test_risk_aversion_scores_mean_minus_std_of_the_members_returns() -> None:
     ens = ProbabilisticEnsemble(2, 1, ensemble_size=3, hidden_sizes=(8,))
     ens.learns_variance.fill_(False)  # an MSE fit: no sampled noise, so each member's path is fixed
     reward = lambda o, a, n: n[:, 0] - 0.1 * a[:, 0] ** 2  # noqa: E731
-    obs = th.tensor([[0.2, -0.4]])
-    acts = th.rand(1, 16, 4, 1, generator=th.Generator().manual_seed(1)) * 2 - 1
-    per_member = th.stack(
-        [TrajectoryEvaluator(ens, reward, None, 3, "tsinf").evaluate(obs, acts, th.tensor([m]))[0] for m in range(3)]
-    )
+    obs = th.tensor([[0.2, -0.4], [-1.0, 0.7]])  # two envs: a candidate's particles must not mix across them
+    acts = th.rand(2, 16, 4, 1, generator=th.Generator().manual_seed(1)) * 2 - 1
+    single = TrajectoryEvaluator(ens, reward, None, 3, "tsinf")
+    per_member = th.stack([single.evaluate(obs, acts, th.tensor([m, m])) for m in range(3)])  # (M, E, N)
     assert float(per_member.std(dim=0).min()) > 1e-3  # the members disagree: the test can tell the scores apart
     for kappa in (0.0, 1.5):
-        scored = TrajectoryEvaluator(ens, reward, None, 3, "tsinf", risk_aversion=kappa).evaluate(obs, acts)[0]
+        scored = TrajectoryEvaluator(ens, reward, None, 3, "tsinf", risk_aversion=kappa).evaluate(obs, acts)
         expected = per_member.mean(dim=0) - kappa * per_member.std(dim=0, unbiased=False)
         th.testing.assert_close(scored, expected, rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.parametrize("kappa", [-0.5, float("nan")])
-def test_risk_aversion_refuses_negative_or_nan(kappa: float) -> None:
+@pytest.mark.parametrize("kappa,propagation", [(-0.5, "tsinf"), (float("nan"), "tsinf"), (1.0, "expectation")])
+def test_risk_aversion_refuses_negative_nan_or_a_single_path(kappa: float, propagation: str) -> None:
     with pytest.raises(ValueError, match="risk_aversion"):
-        TrajectoryEvaluator(constant_ensemble(), lambda o, a, n: o[:, 0], None, 2, "tsinf", risk_aversion=kappa)
+        TrajectoryEvaluator(constant_ensemble(), lambda o, a, n: o[:, 0], None, 2, propagation, risk_aversion=kappa)

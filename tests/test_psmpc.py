@@ -303,8 +303,10 @@ def test_planner_options_of_policy_kwargs_survive_save_load(tiny_kwargs, tmp_pat
         assert policy.planner.optimizer.act_on == "elite-mean" and policy.planner.optimizer.beta == 1.0
     obs = np.array([[0.3, -0.9, 0.4]], dtype=np.float32)
     np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
-    plain = PSMPC.load(path, custom_objects={"policy_kwargs": {"net_arch": model.policy_kwargs["net_arch"]}})
-    assert plain.policy.evaluator.risk_aversion == 0.0  # the option is what changed the plan, not the load
+    without_risk = {k: v for k, v in model.policy_kwargs.items() if k != "risk_aversion"}
+    plain = PSMPC.load(path, custom_objects={"policy_kwargs": without_risk})
+    assert plain.policy.evaluator.risk_aversion == 0.0 and plain.policy.planner.optimizer.act_on == "elite-mean"
+    # Only risk_aversion differs, and the plan with it differs: the option acts, the load does not undo it.
     assert not np.array_equal(plain.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
 
 
