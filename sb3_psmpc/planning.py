@@ -115,12 +115,20 @@ class TrajectoryEvaluator:
         self.propagation = propagation
         self.dtype = dtype
         self.frozen_dims = list(frozen_dims) if frozen_dims else None
-        if not (math.isfinite(risk_aversion) and risk_aversion >= 0.0):
-            raise ValueError(f"risk_aversion must be a finite number >= 0, got {risk_aversion!r}")
-        if risk_aversion > 0.0 and propagation == "expectation":
-            raise ValueError("risk_aversion needs a spread of particles; propagation='expectation' follows one path")
-        self.risk_aversion = float(risk_aversion)
+        self.risk_aversion = risk_aversion  # checked by its setter, here and wherever it is changed later
         self.model_evaluations = 0
+
+    @property
+    def risk_aversion(self) -> float:
+        return self._risk_aversion
+
+    @risk_aversion.setter
+    def risk_aversion(self, value: float) -> None:
+        if not (math.isfinite(value) and value >= 0.0):
+            raise ValueError(f"risk_aversion must be a finite number >= 0, got {value!r}")
+        if value > 0.0 and self.propagation == "expectation":
+            raise ValueError("risk_aversion needs a spread of particles; propagation='expectation' follows one path")
+        self._risk_aversion = float(value)
 
     def prepare_weights(self, members: th.Tensor | None, device: th.device) -> PlanningWeights:
         """The ensemble's weights gathered for ``members`` (or all members) and folded, for :meth:`evaluate`."""
@@ -249,16 +257,16 @@ class TrajectoryEvaluator:
         self.model_evaluations += computed_rows
 
         returns = th.nan_to_num(returns, nan=-1e10, posinf=-1e10, neginf=-1e10)
+        # A candidate's particles: (E, N, P) in fixed mode, (G, E, N, particles per group) otherwise.
+        particle_dims: tuple[int, ...]
         if mode == "fixed":
-            per_particle = returns.reshape(n_envs, n_cand, n_particles)
-            mean_return = per_particle.mean(dim=-1)
+            by_candidate, particle_dims = returns.reshape(n_envs, n_cand, n_particles), (2,)
         else:
-            by_group = returns.reshape(returns.shape[0], n_envs, n_cand, -1)  # (G, E, N, particles per group)
-            mean_return = by_group.mean(dim=(0, 3))
-            per_particle = by_group.permute(1, 2, 0, 3).reshape(n_envs, n_cand, -1)
+            by_candidate, particle_dims = returns.reshape(returns.shape[0], n_envs, n_cand, -1), (0, 3)
+        mean_return = by_candidate.mean(dim=particle_dims)
         if self.risk_aversion == 0.0:
             return mean_return
-        return mean_return - self.risk_aversion * per_particle.std(dim=-1, unbiased=False)
+        return mean_return - self.risk_aversion * by_candidate.std(dim=particle_dims, correction=0)
 
     def _shuffle_members(
         self, state: th.Tensor, returns: th.Tensor, alive: th.Tensor, n_envs: int, n_cand: int, generator: th.Generator | None
