@@ -113,6 +113,35 @@ class TransitionBuffer(ReplayBuffer):
             raise ValueError("Every stored transition is marked lost: collect transitions before fitting the model")
         return Transitions(obs[kept], actions[kept], next_obs[kept], rewards[kept], terminated[kept])
 
+    def recent_episodes(self, max_states: int) -> list[np.ndarray]:
+        """The observations of the most recent episodes, oldest first, each ``(T_i, obs_dim)`` in time order, with at
+        most ``max_states`` in all: whole episodes from the newest back, and of the one that passes the cap, its last
+        states. An episode still running (no done yet) counts, and so does the remainder of one whose start the
+        ring buffer has overwritten.
+
+        :param max_states: states to return at most (>= 1)
+        """
+        if max_states < 1:
+            raise ValueError(f"max_states must be >= 1, got {max_states}")
+        n = self.size()
+        order = np.concatenate([np.arange(self.pos, self.buffer_size), np.arange(0, self.pos)]) if self.full else np.arange(n)
+        pieces: list[tuple[int, np.ndarray]] = []  # (buffer age of the episode's last row, its observations)
+        for env in range(self.n_envs):
+            obs = self.observations[order, env].reshape(n, -1)
+            ends = np.flatnonzero(self.dones[order, env] > 0.5) + 1  # a done row closes its episode
+            starts = np.concatenate([[0], ends])
+            stops = np.concatenate([ends, [n]])
+            pieces.extend((int(stop), obs[start:stop]) for start, stop in zip(starts, stops) if stop > start)
+        pieces.sort(key=lambda piece: piece[0])
+        episodes: list[np.ndarray] = []
+        left = max_states
+        for _, episode in reversed(pieces):
+            if left <= 0:
+                break
+            episodes.append(episode[-left:].astype(np.float32))
+            left -= len(episodes[-1])
+        return episodes[::-1]
+
     def sample_states(self, n: int, rng: np.random.Generator) -> np.ndarray:
         """``n`` observations drawn uniformly from the buffer, e.g. for labelling by the planner."""
         upper = self.size()

@@ -364,6 +364,36 @@ class MPCPolicy(BasePolicy):
             labels.append(first.cpu().numpy())
         return np.concatenate(labels, axis=0)
 
+    def label_episodes(self, episodes: list[np.ndarray]) -> list[np.ndarray]:
+        """The planner's action at every state of recorded episodes, each walked in time order with the plan of one
+        state shifted into the next, as when acting.
+
+        A label is then the action the planner takes there in the middle of an episode, from a warm-started plan,
+        not the cold plan of an isolated state (:meth:`label_states`): on a balancing task the warm start carries
+        the slow corrections (the cart's drift) that a cold plan of a few iterations misses. The episodes are
+        planned side by side as the envs of one batched call, with the whole ensemble (as evaluation plans).
+        The planning-time statistics are left as they were: labels are not actions.
+
+        :param episodes: ``(T_i, obs_dim)`` raw observations of each episode, in time order
+        :return: ``(T_i, act_dim)`` planner actions, one array per episode
+        """
+        if not episodes:
+            return []
+        lengths = np.array([len(episode) for episode in episodes])
+        labels = [np.empty((length, self.action_dim), dtype=np.float32) for length in lengths]
+        plan_stats = (self.plan_seconds, self.plan_calls)
+        state = self.initial_state(len(episodes))
+        for t in range(int(lengths.max())):
+            active = np.flatnonzero(lengths > t)
+            obs = np.stack([episodes[i][t] for i in active]).astype(np.float32)
+            action, active_state = self.plan(obs, tuple(part[active] for part in state), None, False, False)  # type: ignore[arg-type]
+            for part, new_part in zip(state, active_state):
+                part[active] = new_part
+            for row, i in enumerate(active):
+                labels[i][t] = action[row]
+        self.plan_seconds, self.plan_calls = plan_stats
+        return labels
+
     def _predict(self, observation: th.Tensor | dict[str, th.Tensor], deterministic: bool = False) -> th.Tensor:
         assert isinstance(observation, th.Tensor)
         action, _ = self.plan(observation.cpu().numpy().reshape(-1, self.obs_dim), deterministic=deterministic)

@@ -137,6 +137,12 @@ class PSMPC(BaseAlgorithm):
     :param label_warm_start: where the planner's labelling plans start: ``"none"`` (the middle of the bounds: a
         cold plan, weaker than the warm-started plans the planner acts with) or ``"actor"`` (the actor's own action
         sequence rolled through the labelling member's mean dynamics; the same CEM cost per label)
+    :param final_relabel_states: when ``learn`` reaches its budget, label this many of the buffer's most recent
+        states (whole episodes, newest first) with the final planner, walking each episode in time order with the
+        plan warm-started from one state to the next as when acting (:meth:`relabel_with_final_planner`), and
+        refit the actor on those labels alone: Eq. 7 with the final planner as ``P``, where the run's own labels
+        came from the planners of earlier models. ``0`` (default) ends with Algorithm 2's last fit. Costs one plan
+        per state (InvertedPendulum-v5: ~3,000 states, about a minute on one thread)
     :param plan_with_actor: every plan also scores the actor's own action sequence as one more candidate of each
         CEM iteration (TD-MPC2's policy prior), so the planner keeps what the actor does when the model rates it
         higher than anything the search found; needs ``distill=True``
@@ -198,6 +204,7 @@ class PSMPC(BaseAlgorithm):
         label_from: str = "buffer",
         label_warm_start: str = "none",
         plan_with_actor: bool = False,
+        final_relabel_states: int = 0,
         policy_kwargs: dict[str, Any] | None = None,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
@@ -296,6 +303,14 @@ class PSMPC(BaseAlgorithm):
             raise ValueError(f"label_warm_start must be one of {LABEL_WARM_STARTS}, got {label_warm_start!r}")
         self.label_warm_start = label_warm_start
         self.plan_with_actor = plan_with_actor  # MPCPolicy checks that there is an actor to plan with
+        if isinstance(final_relabel_states, bool) or not isinstance(final_relabel_states, (int, np.integer)):
+            raise ValueError(f"final_relabel_states must be an int >= 0, got {final_relabel_states!r}")
+        if final_relabel_states < 0 or (final_relabel_states > 0 and not distill):
+            raise ValueError(
+                f"final_relabel_states={final_relabel_states} relabels states for the actor: it must be >= 0, and > 0 "
+                "only with distill=True"
+            )
+        self.final_relabel_states = final_relabel_states
         self._act_with = "planner"
         # D' (labelled states, in chunks tagged by the actor fit they were made before) and the DAgger states of
         # label_from="actor" live in the replay buffer; this counts the actor's fits, the chunks' clock.
@@ -458,6 +473,9 @@ class PSMPC(BaseAlgorithm):
             # returned (and saved, and evaluated) has learned from every episode it collected.
             self._fit_iteration()
             self._dump_logs()  # this fit's losses in a full row (timesteps, episodes), as the episodes' dumps carry the others
+        if self.final_relabel_states > 0 and self.num_timesteps >= total_timesteps and self._actor_fits > 0:
+            self.relabel_with_final_planner(self.final_relabel_states)
+            self._dump_logs()
         callback.on_training_end()
         return self
 
@@ -704,6 +722,33 @@ class PSMPC(BaseAlgorithm):
         nll = self.policy.actor.fit(dataset_states, dataset_labels, self.actor_epochs, self.actor_batch_size)
         self.logger.record("train/actor_nll", nll)
         self.logger.record("train/actor_dataset_size", len(dataset_states))
+
+    def relabel_with_final_planner(self, max_states: int) -> float:
+        """Label the buffer's most recent states with the current planner and refit the actor on those labels alone.
+
+        The states are the last ``max_states`` of D (whole episodes from the newest back: the planner's and the
+        actor's), each episode walked in time order by :meth:`MPCPolicy.label_episodes`, so that a label is the
+        action of a warm-started plan in mid-episode. The labels join D' as one chunk (a later ``learn`` keeps
+        them), but this fit uses them alone: the older chunks hold the actions of earlier models' planners.
+
+        :param max_states: states to label at most
+        :return: the actor's NLL after the fit (last epoch)
+        """
+        if self.policy.actor is None:
+            raise ValueError("relabel_with_final_planner needs a distilled actor (distill=True)")
+        if not self.policy.ensemble.fitted:
+            raise ValueError("relabel_with_final_planner needs a fitted model: call learn() first")
+        began = time.perf_counter()
+        episodes = self.replay_buffer.recent_episodes(max_states)
+        states = np.concatenate(episodes)
+        labels = np.concatenate(self.policy.label_episodes(episodes))
+        self._add_labels(states, labels)
+        nll = self.policy.actor.fit(states, labels, self.actor_epochs, self.actor_batch_size)
+        self._actor_fits += 1
+        self.logger.record("train/actor_final_nll", nll)
+        self.logger.record("train/actor_final_states", len(states))
+        self.logger.record("time/final_relabel_s", time.perf_counter() - began)
+        return nll
 
     def _states_to_label(self, rng: np.random.Generator) -> np.ndarray:
         n_states = self.label_states_per_iter

@@ -11,6 +11,7 @@ from gymnasium import spaces
 from stable_baselines3.common.evaluation import evaluate_policy
 
 from sb3_psmpc import PSMPC
+from sb3_psmpc.buffers import TransitionBuffer
 from sb3_psmpc.policies import ActorPolicy
 
 OBS = spaces.Box(-3.0, 3.0, (3,), np.float32)
@@ -433,3 +434,100 @@ def test_the_random_baseline_of_distill_benchmark_starts_where_the_evaluations_s
     assert len(baseline) == len(harness) == 3
     np.testing.assert_allclose(np.array(baseline), np.array(harness), atol=1e-6)
     sys.modules.pop("distill", None)
+
+
+def _buffer_with_episodes(lengths: list[int], buffer_size: int = 100) -> tuple[TransitionBuffer, list[float]]:
+    """A one-env buffer holding episodes of the given lengths back to back (the last one left running); each
+    observation is its step's index, so a returned state says which transition it came from."""
+    buffer = TransitionBuffer(buffer_size, spaces.Box(-1e6, 1e6, (2,), np.float32), ACT, n_envs=1)
+    steps = []
+    for i, length in enumerate(lengths):
+        for t in range(length):
+            step = float(len(steps))
+            done = t == length - 1 and i < len(lengths) - 1
+            obs = np.array([[step, i]], dtype=np.float32)
+            buffer.add(obs, obs + 1, np.zeros((1, 2), np.float32), np.zeros(1), np.array([done]), [{}])
+            steps.append(step)
+    return buffer, steps
+
+
+def test_recent_episodes_are_whole_episodes_from_the_newest_back() -> None:
+    buffer, _ = _buffer_with_episodes([3, 4, 3])  # steps 0-2, 3-6, 7-9 (running)
+    episodes = buffer.recent_episodes(100)
+    assert [e[:, 0].tolist() for e in episodes] == [[0, 1, 2], [3, 4, 5, 6], [7, 8, 9]]
+    # Capped: the newest episode whole, then the last states of the one before.
+    assert [e[:, 0].tolist() for e in buffer.recent_episodes(5)] == [[5, 6], [7, 8, 9]]
+    assert [e[:, 0].tolist() for e in buffer.recent_episodes(2)] == [[8, 9]]
+    with pytest.raises(ValueError, match="max_states"):
+        buffer.recent_episodes(0)
+
+
+def test_recent_episodes_read_a_wrapped_ring_buffer_in_time_order() -> None:
+    buffer, _ = _buffer_with_episodes([4, 3, 5], buffer_size=8)  # 12 steps in 8 rows: steps 0-3 overwritten
+    episodes = buffer.recent_episodes(100)
+    assert [e[:, 0].tolist() for e in episodes] == [[4, 5, 6], [7, 8, 9, 10, 11]]  # the first one's rows are gone
+
+
+def test_label_episodes_walks_each_episode_with_its_own_warm_start(distilled, monkeypatch) -> None:
+    """Every state of every episode is planned once, in time order, from the shifted plan of the same episode's
+    previous state; finished episodes drop out of the batch, and the planning-time statistics do not move."""
+    policy = distilled.policy
+    rng = np.random.default_rng(1)
+    episodes = [rng.uniform(-1, 1, size=(n, 3)).astype(np.float32) for n in (2, 4, 1)]
+    calls: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    real_plan = policy.planner.plan
+
+    def recording_plan(obs, mean, *args, **kwargs):
+        result = real_plan(obs, mean, *args, **kwargs)
+        calls.append((obs.cpu().numpy().copy(), mean.cpu().numpy().copy(), result.next_mean.cpu().numpy().copy()))
+        return result
+
+    monkeypatch.setattr(policy.planner, "plan", recording_plan)
+    stats = (policy.plan_seconds, policy.plan_calls)
+    labels = policy.label_episodes(episodes)
+    assert [label.shape for label in labels] == [(2, 1), (4, 1), (1, 1)]
+    assert all((np.abs(label) <= 2.0).all() for label in labels)
+    assert (policy.plan_seconds, policy.plan_calls) == stats
+    active_at = [[0, 1, 2], [0, 1], [1], [1]]
+    assert len(calls) == 4
+    for t, (obs, mean, _) in enumerate(calls):
+        np.testing.assert_array_equal(obs, np.stack([episodes[i][t] for i in active_at[t]]))
+        if t == 0:
+            np.testing.assert_array_equal(mean, policy.planner.initial_mean(3).numpy())
+            continue
+        previous_rows, previous_next = active_at[t - 1], calls[t - 1][2]
+        for row, i in enumerate(active_at[t]):
+            shifted = policy.planner.shift(th.as_tensor(previous_next[previous_rows.index(i)][None]))[0].numpy()
+            np.testing.assert_array_equal(mean[row], shifted)
+
+
+def test_final_relabel_refits_the_actor_on_the_final_planners_labels_of_recent_states(tiny_kwargs, tmp_path) -> None:
+    distill_kwargs = dict(distill=True, relabel="executed+member", label_states_per_iter=4, actor_epochs=3)
+
+    def run(final_relabel_states: int) -> PSMPC:
+        kwargs = dict(final_relabel_states=final_relabel_states, **distill_kwargs, **tiny_kwargs)
+        model = PSMPC("MlpPolicy", "Pendulum-v1", seed=5, **kwargs)
+        return model.learn(650)  # 50 random steps, MPC / actor episodes of 200 steps: the last one is 50 steps in
+
+    plain, relabelled = run(0), run(300)
+    # The relabelling comes after the last env step: the same data, one more actor fit.
+    np.testing.assert_array_equal(plain.replay_buffer.all_transitions().obs, relabelled.replay_buffer.all_transitions().obs)
+    assert relabelled._actor_fits == plain._actor_fits + 1
+    final = relabelled.replay_buffer.label_chunks[-1]
+    np.testing.assert_array_equal(final.states, relabelled.replay_buffer.all_transitions().obs[-300:])
+    assert final.labels.shape == (300, 1) and (np.abs(final.labels) <= 2.0).all()
+
+    def nll(model: PSMPC) -> float:
+        obs, act = th.as_tensor(final.states), th.as_tensor(final.labels)
+        with th.no_grad():
+            return float(-model.actor.log_prob(obs, act).mean())
+
+    # The actor the run ended with before the refit is the plain run's; the refit fits it to the final labels.
+    assert nll(relabelled) < nll(plain)
+    relabelled.save(tmp_path / "m.zip")
+    assert PSMPC.load(tmp_path / "m.zip").final_relabel_states == 300
+    for bad in (-1, True, 2.5):
+        with pytest.raises(ValueError, match="final_relabel_states"):
+            PSMPC("MlpPolicy", "Pendulum-v1", distill=True, final_relabel_states=bad)
+    with pytest.raises(ValueError, match="distill=True"):
+        PSMPC("MlpPolicy", "Pendulum-v1", final_relabel_states=10)
