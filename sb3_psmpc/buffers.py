@@ -117,13 +117,15 @@ class TransitionBuffer(ReplayBuffer):
         """The observations of the most recent episodes, oldest first, each ``(T_i, obs_dim)`` in time order, with at
         most ``max_states`` in all: whole episodes from the newest back, and of the one that passes the cap, its last
         states. An episode still running (no done yet) counts, and so does the remainder of one whose start the
-        ring buffer has overwritten.
+        ring buffer has overwritten. An empty buffer has none.
 
         :param max_states: states to return at most (>= 1)
         """
         if max_states < 1:
             raise ValueError(f"max_states must be >= 1, got {max_states}")
         n = self.size()
+        if n == 0:
+            return []
         order = np.concatenate([np.arange(self.pos, self.buffer_size), np.arange(0, self.pos)]) if self.full else np.arange(n)
         pieces: list[tuple[int, np.ndarray]] = []  # (buffer age of the episode's last row, its observations)
         for env in range(self.n_envs):

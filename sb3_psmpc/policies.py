@@ -386,7 +386,8 @@ class MPCPolicy(BasePolicy):
         for t in range(int(lengths.max())):
             active = np.flatnonzero(lengths > t)
             obs = np.stack([episodes[i][t] for i in active]).astype(np.float32)
-            action, active_state = self.plan(obs, tuple(part[active] for part in state), None, False, False)  # type: ignore[arg-type]
+            active_rows = tuple(part[active] for part in state)
+            action, active_state = self.plan(obs, active_rows, deterministic=False, thompson=False)  # type: ignore[arg-type]
             for part, new_part in zip(state, active_state):
                 part[active] = new_part
             for row, i in enumerate(active):

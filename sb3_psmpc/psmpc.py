@@ -741,6 +741,11 @@ class PSMPC(BaseAlgorithm):
             raise ValueError("relabel_with_final_planner needs a fitted model: call learn() first")
         began = time.perf_counter()
         episodes = self.replay_buffer.recent_episodes(max_states)
+        if not episodes:
+            raise ValueError(
+                "relabel_with_final_planner labels states of the replay buffer, and it is empty: after load(), "
+                "load_replay_buffer() first"
+            )
         states = np.concatenate(episodes)
         labels = np.concatenate(self.policy.label_episodes(episodes))
         self._add_labels(states, labels)

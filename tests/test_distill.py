@@ -525,7 +525,10 @@ def test_final_relabel_refits_the_actor_on_the_final_planners_labels_of_recent_s
     # The actor the run ended with before the refit is the plain run's; the refit fits it to the final labels.
     assert nll(relabelled) < nll(plain)
     relabelled.save(tmp_path / "m.zip")
-    assert PSMPC.load(tmp_path / "m.zip").final_relabel_states == 300
+    loaded = PSMPC.load(tmp_path / "m.zip")
+    assert loaded.final_relabel_states == 300
+    with pytest.raises(ValueError, match="load_replay_buffer"):  # the save holds no buffer: nothing to label
+        loaded.relabel_with_final_planner(10)
     for bad in (-1, True, 2.5):
         with pytest.raises(ValueError, match="final_relabel_states"):
             PSMPC("MlpPolicy", "Pendulum-v1", distill=True, final_relabel_states=bad)
