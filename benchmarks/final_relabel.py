@@ -25,21 +25,6 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from distill import BUDGETS, fraction_from_random, random_return  # noqa: E402
 
-FIELDS = [
-    "env_id",
-    "seed",
-    "budget",
-    "states",
-    "planner",
-    "actor_before",
-    "actor_after",
-    "random",
-    "fraction_before",
-    "fraction_after",
-    "train_s",
-    "relabel_s",
-]
-
 
 def run(env_id: str, seed: int, budget: int, states: int, n_eval: int, overrides: dict[str, Any]) -> dict[str, Any]:
     import torch as th
@@ -104,7 +89,7 @@ def main(argv: list[str] | None = None) -> None:
         rows = [run(*job) for job in jobs]
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "results.csv"), "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=FIELDS)
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
     print("| seed | planner | actor before | actor after | random | fraction before | after | train s | relabel s |")
