@@ -31,16 +31,15 @@ def run(env_id: str, seed: int, budget: int, states: int, n_eval: int, overrides
     from stable_baselines3.common.env_util import make_vec_env
 
     import sb3_psmpc.envs  # noqa: F401  (our own env ids)
-    from sb3_psmpc import PSMPC, load_hyperparams
-    from sb3_psmpc.compare import EVAL_SEED_OFFSET, seeded_evaluation
+    from sb3_psmpc.compare import EVAL_SEED_OFFSET, RunSpec, _make_model, seeded_evaluation
 
     th.set_num_threads(int(os.environ.get("SB3_PSMPC_THREADS", "1")))
-    kwargs = load_hyperparams(env_id)
-    kwargs.update(overrides)
-    kwargs.update(distill=True, final_relabel_states=0)  # the relabelling is called below, after the "before" scores
+    # The harness's own construction (the YAML, the overrides, distill=True); the relabelling is called below,
+    # after the "before" scores.
+    spec = RunSpec("psmpc-actor", env_id, seed, budget, budget, n_eval, {**overrides, "final_relabel_states": 0})
     env = make_vec_env(env_id, n_envs=1, seed=seed)
     eval_env = make_vec_env(env_id, n_envs=1, seed=seed + EVAL_SEED_OFFSET)
-    model = PSMPC("MlpPolicy", env, seed=seed, **kwargs)
+    model = _make_model(spec, env)
     began = time.perf_counter()
     model.learn(budget)
     train_s = time.perf_counter() - began

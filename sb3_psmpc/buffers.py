@@ -86,16 +86,18 @@ class TransitionBuffer(ReplayBuffer):
         """Transitions the model can be fitted on (lost ones excluded)."""
         return self.size() * self.n_envs - int(self.lost[: self.size()].sum())
 
+    def _rows_oldest_first(self) -> np.ndarray:
+        """Indices of the stored rows in time order: a full ring buffer's oldest row is at ``pos``."""
+        if self.full:
+            return np.concatenate([np.arange(self.pos, self.buffer_size), np.arange(0, self.pos)])
+        return np.arange(self.size())
+
     def all_transitions(self) -> Transitions:
         """Every stored transition, flattened over envs (``(N, dim)`` arrays)."""
         n = self.size()
         if n == 0:
             raise ValueError("The buffer is empty: collect transitions before fitting the model")
-        if self.full:
-            # Oldest first, so that a later split or print reads in time order.
-            order = np.concatenate([np.arange(self.pos, self.buffer_size), np.arange(0, self.pos)])
-        else:
-            order = np.arange(n)
+        order = self._rows_oldest_first()
 
         def flat(array: np.ndarray) -> np.ndarray:
             picked = array[order]
@@ -126,7 +128,7 @@ class TransitionBuffer(ReplayBuffer):
         n = self.size()
         if n == 0:
             return []
-        order = np.concatenate([np.arange(self.pos, self.buffer_size), np.arange(0, self.pos)]) if self.full else np.arange(n)
+        order = self._rows_oldest_first()
         pieces: list[tuple[int, np.ndarray]] = []  # (buffer age of the episode's last row, its observations)
         for env in range(self.n_envs):
             obs = self.observations[order, env].reshape(n, -1)

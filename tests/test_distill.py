@@ -436,23 +436,22 @@ def test_the_random_baseline_of_distill_benchmark_starts_where_the_evaluations_s
     sys.modules.pop("distill", None)
 
 
-def _buffer_with_episodes(lengths: list[int], buffer_size: int = 100) -> tuple[TransitionBuffer, list[float]]:
+def _buffer_with_episodes(lengths: list[int], buffer_size: int = 100) -> TransitionBuffer:
     """A one-env buffer holding episodes of the given lengths back to back (the last one left running); each
     observation is its step's index, so a returned state says which transition it came from."""
     buffer = TransitionBuffer(buffer_size, spaces.Box(-1e6, 1e6, (2,), np.float32), ACT, n_envs=1)
-    steps = []
+    step = 0
     for i, length in enumerate(lengths):
         for t in range(length):
-            step = float(len(steps))
             done = t == length - 1 and i < len(lengths) - 1
             obs = np.array([[step, i]], dtype=np.float32)
             buffer.add(obs, obs + 1, np.zeros((1, 2), np.float32), np.zeros(1), np.array([done]), [{}])
-            steps.append(step)
-    return buffer, steps
+            step += 1
+    return buffer
 
 
 def test_recent_episodes_are_whole_episodes_from_the_newest_back() -> None:
-    buffer, _ = _buffer_with_episodes([3, 4, 3])  # steps 0-2, 3-6, 7-9 (running)
+    buffer = _buffer_with_episodes([3, 4, 3])  # steps 0-2, 3-6, 7-9 (running)
     episodes = buffer.recent_episodes(100)
     assert [e[:, 0].tolist() for e in episodes] == [[0, 1, 2], [3, 4, 5, 6], [7, 8, 9]]
     # Capped: the newest episode whole, then the last states of the one before.
@@ -463,7 +462,7 @@ def test_recent_episodes_are_whole_episodes_from_the_newest_back() -> None:
 
 
 def test_recent_episodes_read_a_wrapped_ring_buffer_in_time_order() -> None:
-    buffer, _ = _buffer_with_episodes([4, 3, 5], buffer_size=8)  # 12 steps in 8 rows: steps 0-3 overwritten
+    buffer = _buffer_with_episodes([4, 3, 5], buffer_size=8)  # 12 steps in 8 rows: steps 0-3 overwritten
     episodes = buffer.recent_episodes(100)
     assert [e[:, 0].tolist() for e in episodes] == [[4, 5, 6], [7, 8, 9, 10, 11]]  # the first one's rows are gone
 
