@@ -67,6 +67,10 @@ class MPCPolicy(BasePolicy):
         ``None``: no actor (distillation off)
     :param risk_aversion: score plans by the mean minus this many standard deviations of their particles' returns
         (:class:`~sb3_psmpc.planning.TrajectoryEvaluator`); 0 is PETS' mean
+    :param warm_start: start each plan from the previous one shifted by a step (and, for iCEM, its kept elites),
+        as PETS and TD-MPC2 do; ``False`` starts every plan afresh from the middle of the bounds. On
+        InvertedPendulum-v5 the warm start let the plan's barely-scored tail drift and carry the cart onto its rail
+        (docs/benchmarks.md, "Sample efficiency", sixteenth session)
     :param plan_with_actor: add the actor's own action sequence (:meth:`actor_plan`) to every CEM iteration's
         candidates, so the plan is never scored worse under the model than what the actor would do (TD-MPC2's
         policy prior); needs an actor
@@ -103,6 +107,7 @@ class MPCPolicy(BasePolicy):
         frozen_obs_dims: list[int] | None = None,
         plan_with_actor: bool = False,
         risk_aversion: float = 0.0,
+        warm_start: bool = True,
     ) -> None:
         super().__init__(observation_space, action_space)
         if plan_with_actor and actor_kwargs is None:
@@ -142,6 +147,7 @@ class MPCPolicy(BasePolicy):
         self.register_buffer("action_high", th.as_tensor(action_space.high, dtype=th.float32), persistent=False)
         self.frozen_obs_dims = list(frozen_obs_dims) if frozen_obs_dims else None
         self.risk_aversion = risk_aversion
+        self.warm_start = warm_start
         self.evaluator = TrajectoryEvaluator(
             self.ensemble,
             reward_fn,
@@ -194,6 +200,7 @@ class MPCPolicy(BasePolicy):
             frozen_obs_dims=self.frozen_obs_dims,
             plan_with_actor=self.plan_with_actor,
             risk_aversion=self.risk_aversion,
+            warm_start=self.warm_start,
         )
         return data
 
@@ -289,11 +296,12 @@ class MPCPolicy(BasePolicy):
             proposals,
         )
         action = th.maximum(th.minimum(result.solution[:, 0], self.action_high), self.action_low).cpu().numpy()
-        next_state = (
-            self.planner.shift(result.next_mean).cpu().numpy(),
-            members,
-            result.kept_elites.cpu().numpy(),
-        )
+        if self.warm_start:
+            next_state = (self.planner.shift(result.next_mean).cpu().numpy(), members, result.kept_elites.cpu().numpy())
+        else:
+            # The next plan starts as a fresh episode's would, keeping only the episode's Thompson member.
+            fresh_mean, _, fresh_elites = self.initial_state(n_envs)
+            next_state = (fresh_mean, members, fresh_elites)
         self.plan_seconds += time.perf_counter() - start
         self.plan_calls += n_envs
         return action, next_state

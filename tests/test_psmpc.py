@@ -206,6 +206,40 @@ def test_predict_state_warm_start_and_determinism(tiny_kwargs) -> None:
     np.testing.assert_array_equal(stepped[1], a3)
 
 
+@pytest.mark.parametrize("optimizer", ["cem", "icem"])
+def test_without_warm_start_every_plan_starts_afresh_and_the_option_survives_save_load(
+    tiny_kwargs, tmp_path, optimizer: str
+) -> None:
+    tiny_kwargs["policy_kwargs"]["warm_start"] = False
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, optimizer=optimizer, **tiny_kwargs)
+    model.learn(60)
+    path = tmp_path / "cold.zip"
+    model.save(path)
+    loaded = PSMPC.load(path)
+    assert loaded.policy.warm_start is False
+    obs = np.array([[1.0, 0.0, 0.5]], dtype=np.float32)
+    fresh_mean, _, fresh_elites = model.policy.initial_state(1)
+    for policy_model in (model, loaded):
+        first, state = policy_model.predict(obs, deterministic=True)
+        np.testing.assert_array_equal(state[0], fresh_mean)
+        np.testing.assert_array_equal(state[2], fresh_elites)
+        # A chained call plans from the fresh start, so it repeats the stateless action.
+        second, _ = policy_model.predict(obs, state=state, episode_start=np.array([False]), deterministic=True)
+        np.testing.assert_array_equal(second, first)
+    # Thompson sampling keeps its episode's member though the plan starts afresh.
+    _, state = model.policy.plan(obs, thompson=True)
+    member = state[1].copy()
+    assert member[0] >= 0
+    _, state = model.policy.plan(obs, state, np.array([False]), thompson=True)
+    np.testing.assert_array_equal(state[1], member)
+    # With the warm start (the default) the same weights' chained call plans from the shifted plan instead.
+    warm = PSMPC.load(path, custom_objects={"policy_kwargs": {**model.policy_kwargs, "warm_start": True}})
+    first, state = warm.predict(obs, deterministic=True)
+    assert not np.array_equal(state[0], fresh_mean)
+    second, _ = warm.predict(obs, state=state, episode_start=np.array([False]), deterministic=True)
+    assert not np.array_equal(second, first)
+
+
 def test_mpc_is_mpc_through_save_load_and_logs(tiny_kwargs, tmp_path) -> None:
     from sb3_psmpc import MPC
 
