@@ -59,6 +59,8 @@ InvertedPendulum-v5:
   train_freq: 1
   model_epochs: 40
   batch_size: 128
+  # The warm start is kept: planning afresh every step (policy_kwargs warm_start: false) met 950 on 2 of 3 seeds
+  # against 1 of 3 with it (fifteenth session), one seed dropping to 220 (docs/benchmarks.md, sixteenth session).
   policy_kwargs:
     net_arch: [128, 128, 128]
 
