@@ -115,6 +115,9 @@ class MPCPolicy(BasePolicy):
         assert isinstance(observation_space, spaces.Box) and isinstance(action_space, spaces.Box)
         if propagation not in PROPAGATIONS or propagation == "fixed":
             raise ValueError(f"propagation must be one of {[p for p in PROPAGATIONS if p != 'fixed']}, got {propagation!r}")
+        if not isinstance(warm_start, (bool, np.bool_)):
+            # A string such as "false" would otherwise be truthy and plan warm-started without a word.
+            raise ValueError(f"warm_start must be True or False, got {warm_start!r}")
         if planning_dtype not in _DTYPES:
             raise ValueError(f"planning_dtype must be one of {sorted(_DTYPES)}, got {planning_dtype!r}")
         self.net_arch = list(net_arch) if net_arch is not None else [200, 200, 200, 200]

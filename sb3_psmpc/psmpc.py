@@ -142,7 +142,7 @@ class PSMPC(BaseAlgorithm):
         plan warm-started from one state to the next as when acting (:meth:`relabel_with_final_planner`), and
         refit the actor on those labels alone: Eq. 7 with the final planner as ``P``, where the run's own labels
         came from the planners of earlier models. ``0`` (default) ends with Algorithm 2's last fit. Costs one plan
-        per state: 3,000 InvertedPendulum-v5 states took 289-495 s on one thread beside four other runs
+        per state: 3,000 InvertedPendulum-v5 states took 289-557 s on one thread beside two to four other runs
         (docs/benchmarks.md, "Distillation", fifteenth session)
     :param plan_with_actor: every plan also scores the actor's own action sequence as one more candidate of each
         CEM iteration (TD-MPC2's policy prior), so the planner keeps what the actor does when the model rates it

@@ -238,6 +238,8 @@ def test_without_warm_start_every_plan_starts_afresh_and_the_option_survives_sav
     assert not np.array_equal(state[0], fresh_mean)
     second, _ = warm.predict(obs, state=state, episode_start=np.array([False]), deterministic=True)
     assert not np.array_equal(second, first)
+    with pytest.raises(ValueError, match="warm_start must be True or False"):
+        PSMPC("MlpPolicy", "Pendulum-v1", policy_kwargs={"warm_start": "false"})
 
 
 def test_mpc_is_mpc_through_save_load_and_logs(tiny_kwargs, tmp_path) -> None:
