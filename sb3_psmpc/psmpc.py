@@ -31,7 +31,15 @@ from stable_baselines3.common.vec_env import VecEnv
 from sb3_psmpc.buffers import LabelChunk, TransitionBuffer, Transitions
 from sb3_psmpc.dynamics import MIN_FIT_TRANSITIONS, check_fit_options
 from sb3_psmpc.policies import LABEL_WARM_STARTS, ActorPolicy, MPCPolicy, PlanState
-from sb3_psmpc.rewards import GoalEnvReward, get_reward_spec, goal_layout, is_goal_space, resolve_reward_fn
+from sb3_psmpc.rewards import (
+    GoalEnvReward,
+    get_reward_spec,
+    goal_layout,
+    is_goal_space,
+    resolve_fit_filter,
+    resolve_reward_fn,
+    resolve_termination_fn,
+)
 
 __all__ = ["PSMPC", "MPC"]
 
@@ -104,7 +112,13 @@ class PSMPC(BaseAlgorithm):
     :param buffer_size: transitions kept in all (SB3 splits them evenly over the envs)
     :param reward_fn: batched torch ``(obs, action, next_obs) -> (N,)``, or the name of one in
         ``sb3_psmpc.rewards.PLANNING_REWARDS``; defaults to the known reward of the env id
-    :param termination_fn: batched torch ``(obs, action, next_obs) -> (N,) bool``; defaults to the env id's
+    :param termination_fn: batched torch ``(obs, action, next_obs) -> (N,) bool``, or the name of one in
+        ``sb3_psmpc.rewards.PLANNING_TERMINATIONS``; defaults to the env id's
+    :param fit_filter: which stored transitions the model is fitted on: a batched NumPy ``(obs, actions, next_obs)
+        -> (N,) bool`` mask (``True``: fit it), or the name of one in ``sb3_psmpc.rewards.FIT_FILTERS``; ``None``
+        fits every transition. For dynamics the model should not learn, such as InvertedPendulum-v5's rail impacts:
+        3% of its data, they made the velocities' fit 13-49x worse everywhere else (``inverted_pendulum_off_rail``;
+        that model then planned worse, so the YAML does not use it: docs/benchmarks.md, seventeenth session)
     :param learn_reward: make the ensemble predict the reward; ``None``: only when no reward function is known
         (resolved when the model is built, and saved resolved, so that a load builds the head its weights fit)
     :param planning_dtype: the planner's matmul dtype: ``"auto"`` (bfloat16 on a CPU with native bf16 matmuls,
@@ -192,6 +206,7 @@ class PSMPC(BaseAlgorithm):
         buffer_size: int = 1_000_000,
         reward_fn: Any = None,
         termination_fn: Any = None,
+        fit_filter: Any = None,
         learn_reward: bool | None = None,
         planning_dtype: str = "auto",
         distill: bool = False,
@@ -283,6 +298,8 @@ class PSMPC(BaseAlgorithm):
         self.buffer_size = buffer_size
         self.reward_fn = reward_fn
         self.termination_fn = termination_fn
+        resolve_fit_filter(fit_filter)  # an unknown name fails here, not at the first refit
+        self.fit_filter = fit_filter
         self.learn_reward = learn_reward
         self.planning_dtype = planning_dtype
         if relabel not in RELABEL_MODES:
@@ -344,7 +361,8 @@ class PSMPC(BaseAlgorithm):
         spec = get_reward_spec(self.env_id)
         user_reward_fn = resolve_reward_fn(self.reward_fn)
         reward_fn = user_reward_fn if user_reward_fn is not None else (spec.reward_fn if spec else self._goal_reward_fn)
-        termination_fn = self.termination_fn if self.termination_fn is not None else (spec.termination_fn if spec else None)
+        user_termination_fn = resolve_termination_fn(self.termination_fn)
+        termination_fn = user_termination_fn if user_termination_fn is not None else (spec.termination_fn if spec else None)
         learn_reward = self.learn_reward if self.learn_reward is not None else reward_fn is None
         if not learn_reward and reward_fn is None:
             raise ValueError(
@@ -388,7 +406,7 @@ class PSMPC(BaseAlgorithm):
         if self.reward_fn is not None:
             self._check_reward_fn(resolve_reward_fn(self.reward_fn), "reward_fn")
         if self.termination_fn is not None:
-            self._check_reward_fn(self.termination_fn, "termination_fn")
+            self._check_reward_fn(resolve_termination_fn(self.termination_fn), "termination_fn")
         self.replay_buffer = TransitionBuffer(
             self.buffer_size, self.observation_space, self.action_space, device="cpu", n_envs=self.n_envs
         )
@@ -628,6 +646,8 @@ class PSMPC(BaseAlgorithm):
         data = self.replay_buffer.all_transitions()
         if self._n_updates == 0:
             self._check_known_reward(data)
+        n_stored = len(data.obs)
+        data = self._fitted_transitions(data)
         self.policy.set_training_mode(True)
         learning_rate = self.lr_schedule(self._current_progress_remaining)
         report = self.policy.ensemble.fit(
@@ -662,7 +682,23 @@ class PSMPC(BaseAlgorithm):
         self.logger.record("train/members_kept_previous", sum(epoch == 0 for epoch in report.best_epoch_per_member))
         self.logger.record("train/fit_time", report.seconds)
         self.logger.record("train/n_transitions", report.n_train + report.n_holdout)
+        self.logger.record("train/n_filtered_out", n_stored - len(data.obs))
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+
+    def _fitted_transitions(self, data: Transitions) -> Transitions:
+        """The transitions ``fit_filter`` keeps (all of them without one)."""
+        fit_filter = resolve_fit_filter(self.fit_filter)
+        if fit_filter is None:
+            return data
+        n = len(data.obs)
+        keep = np.asarray(fit_filter(data.obs, data.actions, data.next_obs))
+        if keep.shape != (n,) or keep.dtype != np.bool_:
+            raise ValueError(
+                f"fit_filter must return a bool mask of shape ({n},) for {n} transitions, got {keep.dtype} {keep.shape}"
+            )
+        if keep.sum() < 2:
+            raise ValueError(f"fit_filter kept {int(keep.sum())} of {n} transitions: too few to fit the model on")
+        return Transitions(*(field[keep] for field in data))
 
     def _check_known_reward(self, data: Transitions) -> None:
         """Warn when the reward looked up by env id does not give the rewards the env returned.

@@ -22,15 +22,21 @@ __all__ = [
     "RewardSpec",
     "REWARD_SPECS",
     "PLANNING_REWARDS",
+    "FIT_FILTERS",
+    "PLANNING_TERMINATIONS",
     "get_reward_spec",
     "register_reward",
     "resolve_reward_fn",
+    "resolve_fit_filter",
+    "resolve_termination_fn",
     "is_goal_space",
     "goal_layout",
     "GoalEnvReward",
 ]
 
 TransitionFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
+#: A batched NumPy ``(obs, actions, next_obs) -> (N,) bool`` mask of the transitions the model is fitted on.
+FitFilter = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 
 
 @dataclass(frozen=True)
@@ -184,6 +190,67 @@ PLANNING_REWARDS: dict[str, TransitionFn] = {
     "inverted_pendulum_centered": inverted_pendulum_centered_reward,
     "pusher_behind": pusher_behind_reward,
 }
+
+
+#: InvertedPendulum-v5's cart stops on a joint limit at |x| = 1.
+INVERTED_PENDULUM_RAIL = 1.0
+
+
+def inverted_pendulum_off_rail(obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
+    """Fit filter for InvertedPendulum-v5: the transitions that start and end with the cart 5 cm or more off its rail.
+
+    An impact on the rail (the slider's joint limit) kicks the pole's angular velocity by up to ~5 rad/s within
+    one step, ten times the spread of the free deltas. Those transitions were 3% of a 3,000-step buffer, yet fresh
+    fits of two such buffers predicted the velocities 13-49x worse with them than without (3.1-7.8% against
+    0.16-0.25% relative error; ``benchmarks/ip_rail_fit.py``). Without them the model extrapolates the free dynamics
+    past the rail, so plan with :func:`inverted_pendulum_rail_termination` beside it.
+
+    **Not in the YAML: the better model planned worse.** Trained with this filter and that termination, 3 seeds
+    scored 57.5 / 65.0 / 58.4 at 3,000 steps, against 1000.0 / 960.9 / 220.2 without (docs/benchmarks.md,
+    seventeenth session). Why is not established; the less accurate models' larger predicted noise looked like a
+    cause, but scaling the filtered model's noise up 5-10x in planning only moved 55 to 83-87.
+    """
+    margin = INVERTED_PENDULUM_RAIL - 0.05
+    return (np.abs(obs[:, 0]) < margin) & (np.abs(next_obs[:, 0]) < margin)
+
+
+def inverted_pendulum_rail_termination(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+    """A *planning* termination for InvertedPendulum-v5: the env's, or the cart where :func:`inverted_pendulum_off_rail`
+    stops fitting the model (5 cm from its rail).
+
+    Fitted without the rail's impacts, the model runs the cart through the rail as if it were not there (with the
+    filter alone two seeds scored 53.5 and 57.8), so the planner has to be told that the rail ends the episode. The
+    env does not end it there, but a pole is seldom saved once the cart hits the rail. On a model that balances,
+    this termination cost nothing (500 of 500 steps in 5 episodes; docs/benchmarks.md, seventeenth session).
+    """
+    near_rail = next_obs[:, 0].abs() >= INVERTED_PENDULUM_RAIL - 0.05
+    return inverted_pendulum_termination(obs, action, next_obs) | near_rail
+
+
+#: Planning terminations that differ from the env's own on purpose (named in YAML as ``termination_fn: <name>``).
+PLANNING_TERMINATIONS: dict[str, TransitionFn] = {"inverted_pendulum_rail": inverted_pendulum_rail_termination}
+
+
+#: Fit filters named in YAML as ``fit_filter: <name>`` (see ``PSMPC``'s ``fit_filter``).
+FIT_FILTERS: dict[str, FitFilter] = {"inverted_pendulum_off_rail": inverted_pendulum_off_rail}
+
+
+def resolve_fit_filter(fit_filter: FitFilter | str | None) -> FitFilter | None:
+    """A callable as given, or the fit filter named by a string (see :data:`FIT_FILTERS`)."""
+    if fit_filter is None or callable(fit_filter):
+        return fit_filter
+    if fit_filter not in FIT_FILTERS:
+        raise ValueError(f"Unknown fit_filter name {fit_filter!r}; known names: {sorted(FIT_FILTERS)}")
+    return FIT_FILTERS[fit_filter]
+
+
+def resolve_termination_fn(termination_fn: TransitionFn | str | None) -> TransitionFn | None:
+    """A callable as given, or the planning termination named by a string (see :data:`PLANNING_TERMINATIONS`)."""
+    if termination_fn is None or callable(termination_fn):
+        return termination_fn
+    if termination_fn not in PLANNING_TERMINATIONS:
+        raise ValueError(f"Unknown termination_fn name {termination_fn!r}; known names: {sorted(PLANNING_TERMINATIONS)}")
+    return PLANNING_TERMINATIONS[termination_fn]
 
 
 def resolve_reward_fn(reward_fn: TransitionFn | str | None) -> TransitionFn | None:

@@ -89,6 +89,20 @@ def test_reward_fn_wrong_shape(tiny_kwargs) -> None:
         PSMPC("MlpPolicy", PointEnv(), reward_fn=column_reward, **tiny_kwargs)
 
 
+def test_fit_filter_of_the_wrong_shape_or_unknown_name(tiny_kwargs) -> None:
+    def per_dim(obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
+        return np.abs(obs) < 1  # (N, 2) instead of (N,)
+
+    model = PSMPC("MlpPolicy", PointEnv(), reward_fn=point_reward, fit_filter=per_dim, **tiny_kwargs)
+    with pytest.raises(ValueError, match=r"fit_filter must return a bool mask of shape \(50,\) for 50 transitions"):
+        model.learn(60)
+    nothing = PSMPC("MlpPolicy", PointEnv(), reward_fn=point_reward, fit_filter=lambda o, a, n: o[:, 0] > 100, **tiny_kwargs)
+    with pytest.raises(ValueError, match="fit_filter kept 0 of 50 transitions"):
+        nothing.learn(60)
+    with pytest.raises(ValueError, match="Unknown fit_filter name 'off-rail'"):
+        PSMPC("MlpPolicy", "InvertedPendulum-v5", fit_filter="off-rail")
+
+
 def test_bad_option_values() -> None:
     with pytest.raises(ValueError, match="exploration"):
         PSMPC("MlpPolicy", "Pendulum-v1", exploration="ucb")

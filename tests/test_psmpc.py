@@ -93,6 +93,31 @@ def test_each_refit_logs_the_model_fit(tiny_kwargs) -> None:
     assert any("rollout/ep_rew_mean" in values for values in capture.dumps)
 
 
+def spinning_forward(obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
+    """Pendulum transitions that start with a positive angular velocity (a fit filter for the test below)."""
+    return obs[:, 2] > 0
+
+
+def test_fit_filter_fits_only_the_transitions_it_keeps_and_survives_save_load(tiny_kwargs, tmp_path) -> None:
+    capture = CaptureLog()
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, fit_filter=spinning_forward, **tiny_kwargs)
+    model.set_logger(Logger(folder=None, output_formats=[capture]))
+    model.learn(400)
+    stored = model.replay_buffer.all_transitions()
+    kept = int((stored.obs[:, 2] > 0).sum())
+    assert 0 < kept < len(stored.obs)
+    fit = [values for values in capture.dumps if "train/n_transitions" in values][-1]
+    assert fit["train/n_transitions"] == kept and fit["train/n_filtered_out"] == len(stored.obs) - kept
+    # The input normaliser is fitted on what the model trains on: only positive angular velocities.
+    assert model.policy.ensemble.input_mean[0, 2] > 0.5
+    model.save(tmp_path / "filtered")
+    loaded = PSMPC.load(tmp_path / "filtered")
+    assert loaded.fit_filter(stored.obs, stored.actions, stored.next_obs).sum() == kept
+    named = PSMPC("MlpPolicy", "InvertedPendulum-v5", fit_filter="inverted_pendulum_off_rail", **tiny_kwargs)
+    named.save(tmp_path / "named")
+    assert PSMPC.load(tmp_path / "named").fit_filter == "inverted_pendulum_off_rail"
+
+
 def test_the_fit_that_ends_learn_is_logged_with_its_timestep(tiny_kwargs) -> None:
     capture = CaptureLog()
     model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, **tiny_kwargs)

@@ -124,3 +124,59 @@ def test_pusher_behind_draws_the_tip_behind_the_object() -> None:
     # The env's reward cannot tell the three apart: all at the same distance from the object.
     env_reward = pusher_reward(next_obs, act, next_obs).numpy()
     np.testing.assert_allclose(env_reward, env_reward[0], rtol=1e-6)
+
+
+def test_inverted_pendulum_fit_filter_drops_the_rail_impacts_and_keeps_the_free_dynamics() -> None:
+    from sb3_psmpc.rewards import FIT_FILTERS, inverted_pendulum_off_rail
+
+    assert FIT_FILTERS["inverted_pendulum_off_rail"] is inverted_pendulum_off_rail
+    env = gym.make("InvertedPendulum-v5").unwrapped
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+
+    def step_from(x: float, v: float, action: float) -> tuple[np.ndarray, np.ndarray]:
+        env.set_state(np.array([x, 0.0]), np.array([v, 0.0]))
+        obs = env.state_vector().astype(np.float32)
+        next_obs, *_ = env.step(np.array([action], dtype=np.float32))
+        return obs, next_obs
+
+    # Free dynamics: the cart well inside its rail, at the speeds a balancing planner reaches.
+    free = [step_from(rng.uniform(-0.8, 0.8), rng.uniform(-0.5, 0.5), rng.uniform(-1, 1)) for _ in range(50)]
+    # Impacts: the cart one step from the rail, running into it and pushed (or let run) into it.
+    starts = [(side, rng.uniform(0.5, 1.0), rng.uniform(0, 1)) for side in (1, -1) for _ in range(10)]
+    impacts = [step_from(side * 0.99, side * v, side * u) for side, v, u in starts]
+    for rows, expected in ((free, True), (impacts, False)):
+        obs, next_obs = (np.stack(column) for column in zip(*rows))
+        assert (inverted_pendulum_off_rail(obs, np.zeros((len(obs), 1)), next_obs) == expected).all()
+    # The reason to drop them: the same step in the middle of the rail moves the pole's angular velocity by
+    # 0.75-2.7 rad/s less (measured here) than the impact does. The model cannot fit both from one smooth map.
+    for (side, v, u), (obs, next_obs) in zip(starts, impacts):
+        middle_obs, middle_next = step_from(0.0, side * v, side * u)
+        assert abs((next_obs[3] - obs[3]) - (middle_next[3] - middle_obs[3])) > 0.5
+
+
+def test_the_inverted_pendulum_rail_termination_is_named_and_ends_plans_where_the_fit_filter_stops() -> None:
+    from sb3_psmpc import PSMPC
+    from sb3_psmpc.rewards import inverted_pendulum_off_rail, inverted_pendulum_rail_termination
+
+    model = PSMPC(
+        "MlpPolicy",
+        "InvertedPendulum-v5",
+        termination_fn="inverted_pendulum_rail",
+        ensemble_size=1,
+        num_particles=1,
+        population_size=8,
+        num_elites=2,
+    )
+    assert model.policy.termination_fn is inverted_pendulum_rail_termination
+    cart = np.linspace(-1.1, 1.1, 221)
+    next_obs = np.zeros((len(cart), 4), dtype=np.float32)
+    next_obs[:, 0] = cart
+    obs = np.zeros_like(next_obs)
+    ends = inverted_pendulum_rail_termination(*(th.as_tensor(x) for x in (obs, np.zeros((len(cart), 1)), next_obs)))
+    # Exactly where the model has no data, the plan ends; elsewhere only a fallen pole ends it.
+    assert (ends.numpy() == ~inverted_pendulum_off_rail(obs, np.zeros((len(cart), 1)), next_obs)).all()
+    next_obs[:, 1] = 0.25
+    assert inverted_pendulum_rail_termination(*(th.as_tensor(x) for x in (obs, np.zeros((len(cart), 1)), next_obs))).all()
+    with pytest.raises(ValueError, match="Unknown termination_fn name"):
+        PSMPC("MlpPolicy", "InvertedPendulum-v5", termination_fn="no-such-termination")
