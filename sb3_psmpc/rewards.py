@@ -235,31 +235,28 @@ PLANNING_TERMINATIONS: dict[str, TransitionFn] = {"inverted_pendulum_rail": inve
 FIT_FILTERS: dict[str, FitFilter] = {"inverted_pendulum_off_rail": inverted_pendulum_off_rail}
 
 
+def _resolve_named(value, registry: dict, what: str):  # type: ignore[no-untyped-def]
+    """``value`` if a callable (or ``None``), else the entry of ``registry`` it names."""
+    if value is None or callable(value):
+        return value
+    if value not in registry:
+        raise ValueError(f"Unknown {what} name {value!r}; known names: {sorted(registry)}")
+    return registry[value]
+
+
 def resolve_fit_filter(fit_filter: FitFilter | str | None) -> FitFilter | None:
     """A callable as given, or the fit filter named by a string (see :data:`FIT_FILTERS`)."""
-    if fit_filter is None or callable(fit_filter):
-        return fit_filter
-    if fit_filter not in FIT_FILTERS:
-        raise ValueError(f"Unknown fit_filter name {fit_filter!r}; known names: {sorted(FIT_FILTERS)}")
-    return FIT_FILTERS[fit_filter]
+    return _resolve_named(fit_filter, FIT_FILTERS, "fit_filter")
 
 
 def resolve_termination_fn(termination_fn: TransitionFn | str | None) -> TransitionFn | None:
     """A callable as given, or the planning termination named by a string (see :data:`PLANNING_TERMINATIONS`)."""
-    if termination_fn is None or callable(termination_fn):
-        return termination_fn
-    if termination_fn not in PLANNING_TERMINATIONS:
-        raise ValueError(f"Unknown termination_fn name {termination_fn!r}; known names: {sorted(PLANNING_TERMINATIONS)}")
-    return PLANNING_TERMINATIONS[termination_fn]
+    return _resolve_named(termination_fn, PLANNING_TERMINATIONS, "termination_fn")
 
 
 def resolve_reward_fn(reward_fn: TransitionFn | str | None) -> TransitionFn | None:
     """A callable as given, or the planning reward named by a string (see :data:`PLANNING_REWARDS`)."""
-    if reward_fn is None or callable(reward_fn):
-        return reward_fn
-    if reward_fn not in PLANNING_REWARDS:
-        raise ValueError(f"Unknown reward_fn name {reward_fn!r}; known names: {sorted(PLANNING_REWARDS)}")
-    return PLANNING_REWARDS[reward_fn]
+    return _resolve_named(reward_fn, PLANNING_REWARDS, "reward_fn")
 
 
 def register_reward(

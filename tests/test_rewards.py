@@ -9,6 +9,9 @@ import torch as th
 
 from sb3_psmpc.rewards import REWARD_SPECS, get_reward_spec
 
+#: The smallest planner: these tests only look at which functions a model was built with.
+ONE_MEMBER = dict(ensemble_size=1, num_particles=1, population_size=8, num_elites=2)
+
 # Max and mean |ours - env| per step allowed. Exact ones differ only by float32 rounding of the observation.
 # The locomotion envs reward the x displacement over a frame of 4-5 substeps, and x is not observed: ours uses
 # the mean of the observed start and end velocities. Measured on 300 random steps, seed 0 (gymnasium 1.4,
@@ -92,15 +95,7 @@ def test_planning_reward_by_name() -> None:
     shaped = inverted_pendulum_centered_reward(obs, act, obs)
     expected = inverted_pendulum_reward(obs, act, obs).numpy() - [0.025, 0.0, 0.0]
     np.testing.assert_allclose(shaped.numpy(), expected, rtol=1e-6)
-    model = PSMPC(
-        "MlpPolicy",
-        "InvertedPendulum-v5",
-        reward_fn="inverted_pendulum_centered",
-        ensemble_size=1,
-        num_particles=1,
-        population_size=8,
-        num_elites=2,
-    )
+    model = PSMPC("MlpPolicy", "InvertedPendulum-v5", reward_fn="inverted_pendulum_centered", **ONE_MEMBER)
     assert model.policy.reward_fn is inverted_pendulum_centered_reward
     assert model.policy.termination_fn is not None  # the env's termination still applies
     with pytest.raises(ValueError, match="Unknown reward_fn name"):
@@ -159,15 +154,7 @@ def test_the_inverted_pendulum_rail_termination_is_named_and_ends_plans_where_th
     from sb3_psmpc import PSMPC
     from sb3_psmpc.rewards import inverted_pendulum_off_rail, inverted_pendulum_rail_termination
 
-    model = PSMPC(
-        "MlpPolicy",
-        "InvertedPendulum-v5",
-        termination_fn="inverted_pendulum_rail",
-        ensemble_size=1,
-        num_particles=1,
-        population_size=8,
-        num_elites=2,
-    )
+    model = PSMPC("MlpPolicy", "InvertedPendulum-v5", termination_fn="inverted_pendulum_rail", **ONE_MEMBER)
     assert model.policy.termination_fn is inverted_pendulum_rail_termination
     cart = np.linspace(-1.1, 1.1, 221)
     next_obs = np.zeros((len(cart), 4), dtype=np.float32)
