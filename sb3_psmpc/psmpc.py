@@ -696,8 +696,10 @@ class PSMPC(BaseAlgorithm):
             raise ValueError(
                 f"fit_filter must return a bool mask of shape ({n},) for {n} transitions, got {keep.dtype} {keep.shape}"
             )
-        if keep.sum() < 2:
-            raise ValueError(f"fit_filter kept {int(keep.sum())} of {n} transitions: too few to fit the model on")
+        if keep.sum() < MIN_FIT_TRANSITIONS:
+            raise ValueError(
+                f"fit_filter kept {int(keep.sum())} of {n} transitions: a fit needs at least {MIN_FIT_TRANSITIONS}"
+            )
         return Transitions(*(field[keep] for field in data))
 
     def _check_known_reward(self, data: Transitions) -> None:
