@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch as th
@@ -207,8 +208,9 @@ def inverted_pendulum_off_rail(obs: np.ndarray, actions: np.ndarray, next_obs: n
 
     **Not in the YAML: the better model planned worse.** Trained with this filter and that termination, 3 seeds
     scored 57.5 / 65.0 / 58.4 at 3,000 steps, against 1000.0 / 960.9 / 220.2 without (docs/benchmarks.md,
-    seventeenth session). Why is not established; the less accurate models' larger predicted noise looked like a
-    cause, but scaling the filtered model's noise up 5-10x in planning only moved 55 to 83-87.
+    seventeenth session). Why is not established. The model foresees its own plans (over the 15 steps, to 0.006 in
+    x), so the planner intends the drift. Neither 5-10x its predicted noise nor a cost on the last planned state
+    stopped it; a longer horizon did not either, and a search of 6 CEM iterations kept 2 episodes of 5.
     """
     margin = INVERTED_PENDULUM_RAIL - 0.05
     return (np.abs(obs[:, 0]) < margin) & (np.abs(next_obs[:, 0]) < margin)
@@ -235,7 +237,7 @@ PLANNING_TERMINATIONS: dict[str, TransitionFn] = {"inverted_pendulum_rail": inve
 FIT_FILTERS: dict[str, FitFilter] = {"inverted_pendulum_off_rail": inverted_pendulum_off_rail}
 
 
-def _resolve_named(value, registry: dict, what: str):  # type: ignore[no-untyped-def]
+def _resolve_named(value: Any, registry: dict[str, Any], what: str) -> Any:
     """``value`` if a callable (or ``None``), else the entry of ``registry`` it names."""
     if value is None or callable(value):
         return value
