@@ -9,6 +9,7 @@ reset where ``episode_start`` is true, so ``evaluate_policy`` works unchanged.
 
 from __future__ import annotations
 
+import hashlib
 import time
 from collections.abc import Callable
 from typing import Any
@@ -29,12 +30,20 @@ TransitionFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
 #: Seed of the generator that deterministic planning draws its samples from: a fixed seed makes the action a
 #: pure function of the weights, the observation and the state.
 DETERMINISTIC_SEED = 0
+#: Where deterministic planning takes its noise from (``MPCPolicy(deterministic_noise=...)``).
+DETERMINISTIC_NOISES = ("fixed", "observation")
 # Where a labelling plan starts (MPCPolicy.label_states).
 LABEL_WARM_STARTS = ("none", "actor")
 
 #: ``"auto"`` (``None`` for the evaluator): bf16 on a CPU with native bf16 matmuls, else fp32 (see
 #: :func:`~sb3_psmpc.planning.auto_planning_dtype`).
 _DTYPES: dict[str, th.dtype | None] = {"auto": None, "float32": th.float32, "bfloat16": th.bfloat16}
+
+
+def _observation_seed(obs: np.ndarray) -> int:
+    """A 56-bit seed from the bytes of the float32 observation: equal observations give equal seeds."""
+    digest = hashlib.blake2b(np.ascontiguousarray(obs, dtype=np.float32).tobytes(), digest_size=7).digest()
+    return int.from_bytes(digest, "little")
 
 
 class MPCPolicy(BasePolicy):
@@ -71,6 +80,12 @@ class MPCPolicy(BasePolicy):
         as PETS and TD-MPC2 do; ``False`` starts every plan afresh from the middle of the bounds. On
         InvertedPendulum-v5 the warm start let the plan's barely-scored tail drift and carry the cart onto its rail
         (docs/benchmarks.md, "Sample efficiency", sixteenth session)
+    :param deterministic_noise: the samples of deterministic planning: ``"fixed"`` draws the same ones at every
+        call (seed :data:`DETERMINISTIC_SEED`); ``"observation"`` seeds them from the observation's bytes. Both
+        keep the action a pure function of the weights, the observation and the state, but the fixed samples bias
+        every plan the same way. On three accurate InvertedPendulum models (``fit_filter``) observation-seeded
+        samples scored 273.0 / 496.5 / 159.7 against 57.5 / 65.0 / 58.4; on a less accurate one they did not help
+        (docs/benchmarks.md, "Sample efficiency", seventeenth session). Not measured on other envs.
     :param plan_with_actor: add the actor's own action sequence (:meth:`actor_plan`) to every CEM iteration's
         candidates, so the plan is never scored worse under the model than what the actor would do (TD-MPC2's
         policy prior); needs an actor
@@ -108,6 +123,7 @@ class MPCPolicy(BasePolicy):
         plan_with_actor: bool = False,
         risk_aversion: float = 0.0,
         warm_start: bool = True,
+        deterministic_noise: str = "fixed",
     ) -> None:
         super().__init__(observation_space, action_space)
         if plan_with_actor and actor_kwargs is None:
@@ -120,6 +136,9 @@ class MPCPolicy(BasePolicy):
             raise ValueError(f"warm_start must be True or False, got {warm_start!r}")
         if planning_dtype not in _DTYPES:
             raise ValueError(f"planning_dtype must be one of {sorted(_DTYPES)}, got {planning_dtype!r}")
+        if deterministic_noise not in DETERMINISTIC_NOISES:
+            raise ValueError(f"deterministic_noise must be one of {DETERMINISTIC_NOISES}, got {deterministic_noise!r}")
+        self.deterministic_noise = deterministic_noise
         self.net_arch = list(net_arch) if net_arch is not None else [200, 200, 200, 200]
         self.activation = activation
         self.ensemble_size = ensemble_size
@@ -204,6 +223,7 @@ class MPCPolicy(BasePolicy):
             plan_with_actor=self.plan_with_actor,
             risk_aversion=self.risk_aversion,
             warm_start=self.warm_start,
+            deterministic_noise=self.deterministic_noise,
         )
         return data
 
@@ -286,7 +306,8 @@ class MPCPolicy(BasePolicy):
             members_t = th.as_tensor(members, device=self.device)
         generator = None
         if deterministic:
-            generator = th.Generator(device=self.device).manual_seed(DETERMINISTIC_SEED)
+            seed = DETERMINISTIC_SEED if self.deterministic_noise == "fixed" else _observation_seed(obs)
+            generator = th.Generator(device=self.device).manual_seed(seed)
         start = time.perf_counter()
         obs_t = th.as_tensor(obs, dtype=th.float32, device=self.device)
         proposals = self.actor_plan(obs_t, members_t)[:, None] if self.plan_with_actor and self.actor is not None else None

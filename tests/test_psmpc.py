@@ -267,6 +267,28 @@ def test_without_warm_start_every_plan_starts_afresh_and_the_option_survives_sav
         PSMPC("MlpPolicy", "Pendulum-v1", policy_kwargs={"warm_start": "false"})
 
 
+def test_observation_seeded_noise_is_deterministic_per_observation_and_survives_save_load(tiny_kwargs, tmp_path) -> None:
+    tiny_kwargs["policy_kwargs"]["deterministic_noise"] = "observation"
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, **tiny_kwargs)
+    model.learn(60)
+    model.save(tmp_path / "noise.zip")
+    loaded = PSMPC.load(tmp_path / "noise.zip")
+    assert loaded.policy.deterministic_noise == "observation"
+    fixed = PSMPC.load(
+        tmp_path / "noise.zip", custom_objects={"policy_kwargs": {**model.policy_kwargs, "deterministic_noise": "fixed"}}
+    )
+    observations = np.array([[np.cos(a), np.sin(a), 0.3] for a in np.linspace(-3, 3, 8)], dtype=np.float32)
+    seeded = [model.predict(obs[None], deterministic=True)[0] for obs in observations]
+    # A pure function of weights and observation, after a save and load as well.
+    for obs, action in zip(observations, seeded):
+        np.testing.assert_array_equal(model.predict(obs[None], deterministic=True)[0], action)
+        np.testing.assert_array_equal(loaded.predict(obs[None], deterministic=True)[0], action)
+    # The same weights with the fixed samples plan otherwise: the noise is not the fixed seed's.
+    assert any(not np.array_equal(fixed.predict(obs[None], deterministic=True)[0], a) for obs, a in zip(observations, seeded))
+    with pytest.raises(ValueError, match="deterministic_noise must be one of"):
+        PSMPC("MlpPolicy", "Pendulum-v1", policy_kwargs={"deterministic_noise": "random"})
+
+
 def test_mpc_is_mpc_through_save_load_and_logs(tiny_kwargs, tmp_path) -> None:
     from sb3_psmpc import MPC
 
