@@ -443,7 +443,8 @@ class MPCPolicy(BasePolicy):
 
         ``deterministic=True`` plans with the whole ensemble under ``propagation`` (the Thompson member in
         ``state`` is not used: evaluation scores the posterior mean, not one sample of it), drawing its samples
-        from a generator seeded with :data:`DETERMINISTIC_SEED` at every call. With no ``state`` the action is
+        from a generator seeded at every call with :data:`DETERMINISTIC_SEED` (or from the observation, with
+        ``deterministic_noise="observation"``). With no ``state`` the action is
         then a pure function of the weights and the observation; with one, also of its warm-start plan.
         ``deterministic=False`` (training) plans with each env's member where Thompson sampling drew one.
         """
