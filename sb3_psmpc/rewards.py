@@ -195,6 +195,9 @@ PLANNING_REWARDS: dict[str, TransitionFn] = {
 
 #: InvertedPendulum-v5's cart stops on a joint limit at |x| = 1.
 INVERTED_PENDULUM_RAIL = 1.0
+#: Where the off-rail fit filter stops and the rail termination starts: 5 cm from the rail. One constant, so that
+#: the planner's terminal region is exactly where the filtered model has no data.
+INVERTED_PENDULUM_FIT_EDGE = INVERTED_PENDULUM_RAIL - 0.05
 
 
 def inverted_pendulum_off_rail(obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
@@ -212,8 +215,7 @@ def inverted_pendulum_off_rail(obs: np.ndarray, actions: np.ndarray, next_obs: n
     x), so the planner intends the drift. Neither 5-10x its predicted noise nor a cost on the last planned state
     stopped it; a longer horizon did not either, and a search of 6 CEM iterations kept 2 episodes of 5.
     """
-    margin = INVERTED_PENDULUM_RAIL - 0.05
-    return (np.abs(obs[:, 0]) < margin) & (np.abs(next_obs[:, 0]) < margin)
+    return (np.abs(obs[:, 0]) < INVERTED_PENDULUM_FIT_EDGE) & (np.abs(next_obs[:, 0]) < INVERTED_PENDULUM_FIT_EDGE)
 
 
 def inverted_pendulum_rail_termination(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
@@ -225,7 +227,7 @@ def inverted_pendulum_rail_termination(obs: th.Tensor, action: th.Tensor, next_o
     env does not end it there, but a pole is seldom saved once the cart hits the rail. On a model that balances,
     this termination cost nothing (500 of 500 steps in 5 episodes; docs/benchmarks.md, seventeenth session).
     """
-    near_rail = next_obs[:, 0].abs() >= INVERTED_PENDULUM_RAIL - 0.05
+    near_rail = next_obs[:, 0].abs() >= INVERTED_PENDULUM_FIT_EDGE
     return inverted_pendulum_termination(obs, action, next_obs) | near_rail
 
 
