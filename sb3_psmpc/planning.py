@@ -16,17 +16,25 @@ This module knows nothing of SB3 or gymnasium: it gets bounds as arrays and rewa
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+import warnings
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
+import numpy as np
 import torch as th
+from torch import nn
 
+from sb3_psmpc.control.lqr import dlqr
 from sb3_psmpc.dynamics import PlanningWeights, ProbabilisticEnsemble
 
 __all__ = [
     "PROPAGATIONS",
     "OPTIMIZERS",
     "TrajectoryEvaluator",
+    "LQRTerminalCost",
+    "TERMINAL_COSTS",
+    "make_terminal_cost",
     "CEMOptimizer",
     "ICEMOptimizer",
     "RandomShootingOptimizer",
@@ -38,6 +46,7 @@ __all__ = [
 ]
 
 RewardFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
+StateCostFn = Callable[[th.Tensor], th.Tensor]
 Objective = Callable[[th.Tensor], th.Tensor]
 
 #: ``ts1``: each particle re-draws its member every step; ``tsinf``: each particle keeps one member for the whole
@@ -86,6 +95,9 @@ class TrajectoryEvaluator:
         members' disagreement (epistemic) and the sampled noise (aleatoric); with a Thompson member (PSMPC's training
         episodes) only the sampled noise, which a model fitted by MSE does not have. Refused with ``expectation``,
         whose one path has no spread
+    :param terminal_cost: batched ``(obs) -> (rows,)`` cost of a state (e.g. :class:`LQRTerminalCost`), or ``None``.
+        Each particle is charged it once: for the state where ``termination_fn`` ends it, or else for its state
+        at the horizon's end. Charging ended particles too keeps falling from being a way out of the cost
     """
 
     def __init__(
@@ -98,6 +110,7 @@ class TrajectoryEvaluator:
         dtype: th.dtype | None = th.float32,
         frozen_dims: list[int] | None = None,
         risk_aversion: float = 0.0,
+        terminal_cost: StateCostFn | None = None,
     ) -> None:
         if propagation not in PROPAGATIONS:
             raise ValueError(f"propagation must be one of {PROPAGATIONS}, got {propagation!r}")
@@ -116,6 +129,7 @@ class TrajectoryEvaluator:
         self.dtype = dtype
         self.frozen_dims = list(frozen_dims) if frozen_dims else None
         self.risk_aversion = risk_aversion  # checked by its setter, here and wherever it is changed later
+        self.terminal_cost = terminal_cost
         self.model_evaluations = 0
 
     @property
@@ -246,12 +260,20 @@ class TrajectoryEvaluator:
             else:
                 assert self.reward_fn is not None
                 reward = self._check_reward(self.reward_fn(flat_obs, flat_act, flat_next), rows, "reward_fn")
+            ends_here: th.Tensor | None = None  # particles charged the terminal cost at this step
             if self.termination_fn is None:
                 returns.add_(reward.view(alive.shape))  # every particle stays alive: no mask needed
+                if self.terminal_cost is not None and t == horizon - 1:
+                    ends_here = alive
             else:
                 returns = returns + th.where(alive, reward.reshape(alive.shape), th.zeros((), device=device))
                 done = self._check_reward(self.termination_fn(flat_obs, flat_act, flat_next), rows, "termination_fn")
+                if self.terminal_cost is not None:
+                    ends_here = alive if t == horizon - 1 else alive & done.reshape(alive.shape).bool()
                 alive = alive & ~done.reshape(alive.shape).bool()
+            if ends_here is not None:
+                cost = self._check_reward(self.terminal_cost(flat_next), rows, "terminal_cost").reshape(alive.shape)  # type: ignore[misc]
+                returns = returns - th.where(ends_here, cost, th.zeros((), device=device))
             state, next_state = next_state, state
         # Rows the model computed (the first step's shared inputs once), as the planner benchmark's roofline counts them.
         self.model_evaluations += computed_rows
@@ -289,6 +311,124 @@ class TrajectoryEvaluator:
         packed = packed.reshape(n_envs, n_cand, n_members, per_member, -1).permute(2, 0, 1, 3, 4)
         packed = packed.reshape(n_members, -1, packed.shape[-1])
         return packed[..., :obs_dim].contiguous(), packed[..., obs_dim], packed[..., obs_dim + 1] > 0.5
+
+
+class LQRTerminalCost(nn.Module):
+    """A terminal cost ``weight * d^T P d`` of a state's deviation ``d`` from a set point, with ``P`` the LQR
+    cost-to-go of the model's own linearisation there (MPC's classic terminal cost: the infinite-horizon cost of
+    the state the horizon ends in, so a plan cannot leave the rest of the episode in a state it cannot recover).
+
+    :meth:`fit` linearises the members' mean predicted delta about the set point, ``x' = A x + B u`` with
+    ``A = I + d delta / dx`` and ``B = d delta / du``, and solves the discrete Riccati equation for the state and
+    action costs (:func:`sb3_psmpc.control.lqr.dlqr`). ``P`` is a buffer, so it is saved and loaded with the
+    policy's weights. Before the first fit, and after a fit whose Riccati equation has no stabilising solution
+    (warned), ``P`` is the state cost itself.
+
+    :param obs_dim: observation size
+    :param action_dim: action size
+    :param state_cost: the diagonal of LQR's ``Q`` (one weight per observation dim)
+    :param action_cost: the diagonal of LQR's ``R``: one weight per action dim, or one for all
+    :param weight: scale of the charged cost against the planning reward
+    :param set_point_obs: the state linearised about (zeros when ``None``)
+    :param set_point_action: the action linearised about (zeros when ``None``)
+    """
+
+    cost_matrix: th.Tensor
+    set_point: th.Tensor
+    set_point_action: th.Tensor
+    solved: th.Tensor
+
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        state_cost: Sequence[float],
+        action_cost: Sequence[float] | float,
+        weight: float = 1.0,
+        set_point_obs: Sequence[float] | None = None,
+        set_point_action: Sequence[float] | None = None,
+    ) -> None:
+        super().__init__()
+        q = np.asarray(state_cost, dtype=np.float64)
+        r = np.broadcast_to(np.asarray(action_cost, dtype=np.float64), (action_dim,)).copy()
+        if q.shape != (obs_dim,) or (q < 0).any() or (r <= 0).any() or not math.isfinite(weight) or weight < 0:
+            raise ValueError(
+                f"LQRTerminalCost needs state_cost of {obs_dim} weights >= 0, action_cost > 0 (one or {action_dim}) and a "
+                f"finite weight >= 0; got state_cost {q.tolist()}, action_cost {r.tolist()}, weight {weight}"
+            )
+        self.state_weights, self.action_weights, self.weight = q, r, float(weight)
+        point = np.zeros(obs_dim) if set_point_obs is None else np.asarray(set_point_obs, dtype=np.float64)
+        action = np.zeros(action_dim) if set_point_action is None else np.asarray(set_point_action, dtype=np.float64)
+        if point.shape != (obs_dim,) or action.shape != (action_dim,):
+            raise ValueError(
+                f"set points must have shapes ({obs_dim},) and ({action_dim},), got {point.shape} and {action.shape}"
+            )
+        self.register_buffer("set_point", th.as_tensor(point, dtype=th.float32))
+        self.register_buffer("set_point_action", th.as_tensor(action, dtype=th.float32))
+        self.register_buffer("cost_matrix", th.as_tensor(np.diag(q) * self.weight, dtype=th.float32))
+        self.register_buffer("solved", th.tensor(False))  # whether cost_matrix holds a Riccati solution
+
+    def linearise(self, ensemble: ProbabilisticEnsemble) -> tuple[np.ndarray, np.ndarray]:
+        """``(A, B)`` of the members' mean predicted next state about the set point."""
+        obs_dim = self.set_point.shape[0]
+
+        def mean_delta(obs: th.Tensor, action: th.Tensor) -> th.Tensor:
+            mean, _ = ensemble.predict(obs[None], action[None])
+            return mean[:, 0, :obs_dim].mean(dim=0)
+
+        point = self.set_point.to(ensemble.input_mean.device)
+        action = self.set_point_action.to(point.device)
+        with th.enable_grad():
+            d_obs, d_action = th.autograd.functional.jacobian(mean_delta, (point, action))
+        return np.eye(obs_dim) + d_obs.double().cpu().numpy(), d_action.double().cpu().numpy()
+
+    def fit(self, ensemble: ProbabilisticEnsemble) -> bool:
+        """Solve for ``P`` on ``ensemble``'s linearisation; return whether the Riccati equation was solved."""
+        a, b = self.linearise(ensemble)
+        solved = True
+        try:
+            _, p = dlqr(a, b, np.diag(self.state_weights), np.diag(self.action_weights))
+        except RuntimeError as error:
+            warnings.warn(
+                f"LQRTerminalCost: no LQR solution on this model's linearisation ({error}); charging the state cost "
+                "itself until a later fit solves it",
+                stacklevel=2,
+            )
+            p, solved = np.diag(self.state_weights), False
+        self.cost_matrix.copy_(th.as_tensor(p * self.weight, dtype=th.float32))
+        self.solved.fill_(solved)
+        return solved
+
+    def forward(self, obs: th.Tensor) -> th.Tensor:
+        deviation = obs - self.set_point
+        return ((deviation @ self.cost_matrix) * deviation).sum(dim=-1)
+
+
+#: Named terminal costs (``terminal_cost=`` of :class:`~sb3_psmpc.MPCPolicy` and :class:`~sb3_psmpc.PSMPC`), each the
+#: keyword arguments of :class:`LQRTerminalCost`. ``inverted_pendulum_lqr``: InvertedPendulum-v5 about the upright
+#: cart at the centre; Q weighs cart position and pole angle 1, their velocities 0.1, R = 0.1. The weight 0.3 was
+#: screened on two saved models that fell or hit the rail under every other planner variant tried (docs/benchmarks.md,
+#: eighteenth session): both kept 5 of 5 episodes to 500 steps with it.
+TERMINAL_COSTS: dict[str, dict[str, Any]] = {
+    "inverted_pendulum_lqr": dict(state_cost=(1.0, 1.0, 0.1, 0.1), action_cost=0.1, weight=0.3),
+}
+
+
+def make_terminal_cost(spec: str | dict[str, Any] | None, obs_dim: int, action_dim: int) -> LQRTerminalCost | None:
+    """An :class:`LQRTerminalCost` from a name in :data:`TERMINAL_COSTS` or a dict of its keyword arguments."""
+    if spec is None:
+        return None
+    if isinstance(spec, str):
+        if spec not in TERMINAL_COSTS:
+            raise ValueError(
+                f"unknown terminal_cost {spec!r}: known names are {sorted(TERMINAL_COSTS)}, or pass a dict "
+                "of LQRTerminalCost's keyword arguments"
+            )
+        spec = TERMINAL_COSTS[spec]
+    if not isinstance(spec, dict):
+        names = sorted(TERMINAL_COSTS)
+        raise ValueError(f"terminal_cost must be None, a name in {names} or a dict, got {type(spec).__name__}")
+    return LQRTerminalCost(obs_dim, action_dim, **spec)
 
 
 @dataclass

@@ -20,7 +20,7 @@ from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
 
 from sb3_psmpc.dynamics import ProbabilisticEnsemble
-from sb3_psmpc.planning import PROPAGATIONS, Planner, TrajectoryEvaluator, make_optimizer
+from sb3_psmpc.planning import PROPAGATIONS, Planner, TrajectoryEvaluator, make_optimizer, make_terminal_cost
 
 __all__ = ["MPCPolicy", "ActorPolicy", "PlanState"]
 
@@ -86,6 +86,10 @@ class MPCPolicy(BasePolicy):
         every plan the same way. On three accurate InvertedPendulum models (``fit_filter``) observation-seeded
         samples scored 273.0 / 496.5 / 159.7 against 57.5 / 65.0 / 58.4; on a less accurate one they did not help
         (docs/benchmarks.md, "Sample efficiency", seventeenth session). Not measured on other envs.
+    :param terminal_cost: a cost charged to each particle once, for the state it ends in
+        (:class:`~sb3_psmpc.planning.LQRTerminalCost`): a name in :data:`~sb3_psmpc.planning.TERMINAL_COSTS`, a
+        dict of that class's keyword arguments, or ``None`` (none). :meth:`fit_terminal_cost` re-solves it on
+        the current model; PSMPC does so after every refit
     :param plan_with_actor: add the actor's own action sequence (:meth:`actor_plan`) to every CEM iteration's
         candidates, so the plan is never scored worse under the model than what the actor would do (TD-MPC2's
         policy prior); needs an actor
@@ -124,6 +128,7 @@ class MPCPolicy(BasePolicy):
         risk_aversion: float = 0.0,
         warm_start: bool = True,
         deterministic_noise: str = "fixed",
+        terminal_cost: str | dict[str, Any] | None = None,
     ) -> None:
         super().__init__(observation_space, action_space)
         if plan_with_actor and actor_kwargs is None:
@@ -170,6 +175,9 @@ class MPCPolicy(BasePolicy):
         self.frozen_obs_dims = list(frozen_obs_dims) if frozen_obs_dims else None
         self.risk_aversion = risk_aversion
         self.warm_start = warm_start
+        self.terminal_cost_spec = terminal_cost
+        # A submodule: its Riccati solution is in the state dict, saved and loaded with the ensemble it came from.
+        self.terminal_cost = make_terminal_cost(terminal_cost, self.obs_dim, self.action_dim)
         self.evaluator = TrajectoryEvaluator(
             self.ensemble,
             reward_fn,
@@ -179,6 +187,7 @@ class MPCPolicy(BasePolicy):
             _DTYPES[planning_dtype],
             self.frozen_obs_dims,
             risk_aversion,
+            self.terminal_cost,
         )
         self.planner = Planner(
             self.evaluator,
@@ -195,6 +204,13 @@ class MPCPolicy(BasePolicy):
         self.actor: ActorPolicy | None = (
             ActorPolicy(observation_space, action_space, **self.actor_kwargs) if self.actor_kwargs is not None else None
         )
+
+    def fit_terminal_cost(self) -> bool | None:
+        """Re-solve the terminal cost on the current ensemble: whether its Riccati equation was solved (``None``
+        without a terminal cost)."""
+        if self.terminal_cost is None:
+            return None
+        return self.terminal_cost.fit(self.ensemble)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         # Only our own arguments (SB3's base adds normalize_images, which these policies do not take).
@@ -224,6 +240,7 @@ class MPCPolicy(BasePolicy):
             risk_aversion=self.risk_aversion,
             warm_start=self.warm_start,
             deterministic_noise=self.deterministic_noise,
+            terminal_cost=self.terminal_cost_spec,
         )
         return data
 

@@ -30,6 +30,7 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_psmpc.buffers import LabelChunk, TransitionBuffer, Transitions
 from sb3_psmpc.dynamics import MIN_FIT_TRANSITIONS, check_fit_options
+from sb3_psmpc.planning import TERMINAL_COSTS, make_terminal_cost
 from sb3_psmpc.policies import LABEL_WARM_STARTS, ActorPolicy, MPCPolicy, PlanState
 from sb3_psmpc.rewards import (
     GoalEnvReward,
@@ -119,6 +120,10 @@ class PSMPC(BaseAlgorithm):
         fits every transition. For dynamics the model should not learn, such as InvertedPendulum-v5's rail impacts:
         3% of its data, they made the velocities' fit 13-49x worse everywhere else (``inverted_pendulum_off_rail``;
         that model then planned worse, so the YAML does not use it: docs/benchmarks.md, seventeenth session)
+    :param terminal_cost: charge each planned particle the LQR cost-to-go of the state its horizon (or its
+        termination) ends in, ``P`` re-solved on the model's linearisation after every refit: a name in
+        ``sb3_psmpc.planning.TERMINAL_COSTS`` (``"inverted_pendulum_lqr"``), a dict of
+        :class:`~sb3_psmpc.planning.LQRTerminalCost`'s keyword arguments, or ``None`` (no terminal cost)
     :param learn_reward: make the ensemble predict the reward; ``None``: only when no reward function is known
         (resolved when the model is built, and saved resolved, so that a load builds the head its weights fit)
     :param planning_dtype: the planner's matmul dtype: ``"auto"`` (bfloat16 on a CPU with native bf16 matmuls,
@@ -207,6 +212,7 @@ class PSMPC(BaseAlgorithm):
         reward_fn: Any = None,
         termination_fn: Any = None,
         fit_filter: Any = None,
+        terminal_cost: str | dict[str, Any] | None = None,
         learn_reward: bool | None = None,
         planning_dtype: str = "auto",
         distill: bool = False,
@@ -300,6 +306,9 @@ class PSMPC(BaseAlgorithm):
         self.termination_fn = termination_fn
         resolve_fit_filter(fit_filter)  # an unknown name fails here, not at the first refit
         self.fit_filter = fit_filter
+        if isinstance(terminal_cost, str) and terminal_cost not in TERMINAL_COSTS:
+            make_terminal_cost(terminal_cost, 0, 0)  # raises the error that lists the known names
+        self.terminal_cost = terminal_cost
         self.learn_reward = learn_reward
         self.planning_dtype = planning_dtype
         if relabel not in RELABEL_MODES:
@@ -423,6 +432,7 @@ class PSMPC(BaseAlgorithm):
             propagation=self.propagation,
             optimizer=self.optimizer,
             planning_dtype=self.planning_dtype,
+            terminal_cost=self.terminal_cost,
             model_learning_rate=self.lr_schedule(1.0),
             weight_decay=self.weight_decay,
         )
@@ -668,6 +678,9 @@ class PSMPC(BaseAlgorithm):
             rng=np.random.default_rng(np.random.randint(2**31 - 1)),
         )
         self.policy.set_training_mode(False)
+        terminal_cost_solved = self.policy.fit_terminal_cost()
+        if terminal_cost_solved is not None:
+            self.logger.record("train/terminal_cost_solved", float(terminal_cost_solved))
         self._n_updates += 1
         self._episodes_since_fit = 0
         self.logger.record("train/learning_rate", learning_rate)

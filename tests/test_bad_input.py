@@ -103,6 +103,16 @@ def test_fit_filter_of_the_wrong_shape_or_unknown_name(tiny_kwargs) -> None:
         PSMPC("MlpPolicy", "InvertedPendulum-v5", fit_filter="off-rail")
 
 
+def test_terminal_cost_of_an_unknown_name_or_the_wrong_size() -> None:
+    with pytest.raises(ValueError, match=r"unknown terminal_cost 'lqr': known names are \['inverted_pendulum_lqr'\]"):
+        PSMPC("MlpPolicy", "InvertedPendulum-v5", terminal_cost="lqr", _init_setup_model=False)
+    # Pendulum-v1 observes 3 numbers: InvertedPendulum's 4 state weights do not fit it.
+    with pytest.raises(ValueError, match=r"state_cost of 3 weights >= 0"):
+        PSMPC("MlpPolicy", "Pendulum-v1", terminal_cost="inverted_pendulum_lqr")
+    with pytest.raises(ValueError, match="terminal_cost must be None, a name"):
+        PSMPC("MlpPolicy", "Pendulum-v1", terminal_cost=3)
+
+
 def test_bad_option_values() -> None:
     with pytest.raises(ValueError, match="exploration"):
         PSMPC("MlpPolicy", "Pendulum-v1", exploration="ucb")

@@ -5,14 +5,17 @@ import copy
 import pytest
 import torch as th
 
+from sb3_psmpc.control import riccati_residual
 from sb3_psmpc.dynamics import ProbabilisticEnsemble
 from sb3_psmpc.planning import (
     CEMOptimizer,
     ICEMOptimizer,
+    LQRTerminalCost,
     Planner,
     RandomShootingOptimizer,
     TrajectoryEvaluator,
     colored_noise,
+    make_terminal_cost,
 )
 
 LOW, HIGH = th.tensor([-1.0, -1.0]), th.tensor([1.0, 1.0])
@@ -159,6 +162,65 @@ def test_no_reward_after_predicted_termination() -> None:
     th.testing.assert_close(returns, th.full((1, 3), 3.0))
     ev_free = TrajectoryEvaluator(ens, ones, None, num_particles=2, propagation="tsinf")
     th.testing.assert_close(ev_free.evaluate(th.zeros(1, 2), th.zeros(1, 3, 10, 1)), th.full((1, 3), 10.0))
+
+
+def test_terminal_cost_is_charged_once_for_the_state_a_particle_ends_in() -> None:
+    ens = constant_ensemble()
+    ones = lambda o, a, n: th.ones(o.shape[0])  # noqa: E731
+    terminal = lambda o, a, n: n[:, 0] > 2.5  # noqa: E731
+    cost = lambda o: 10.0 * o[:, 0].round()  # noqa: E731  (rounded: the model's tiny noise is not the point)
+    # x: 0 -> 1 -> 2 -> 3, where the particle ends: 3 rewards, and the cost of x = 3 once (none for later states).
+    ended = TrajectoryEvaluator(ens, ones, terminal, num_particles=2, propagation="tsinf", terminal_cost=cost)
+    th.testing.assert_close(ended.evaluate(th.zeros(1, 2), th.zeros(1, 3, 10, 1)), th.full((1, 3), 3.0 - 30.0))
+    # Alive through a horizon of 2: 2 rewards and the cost of the last state, x = 2.
+    th.testing.assert_close(ended.evaluate(th.zeros(1, 2), th.zeros(1, 3, 2, 1)), th.full((1, 3), 2.0 - 20.0))
+    free = TrajectoryEvaluator(ens, ones, None, num_particles=2, propagation="tsinf", terminal_cost=cost)
+    th.testing.assert_close(free.evaluate(th.zeros(1, 2), th.zeros(1, 3, 4, 1)), th.full((1, 3), 4.0 - 40.0))
+    bad = TrajectoryEvaluator(ens, ones, None, num_particles=2, terminal_cost=lambda o: o)
+    with pytest.raises(ValueError, match=r"terminal_cost must return a tensor of shape \(batch,\)"):
+        bad.evaluate(th.zeros(1, 2), th.zeros(1, 3, 2, 1))
+
+
+def test_lqr_terminal_cost_is_the_riccati_solution_of_the_models_linearisation() -> None:
+    th.manual_seed(0)
+    ens = ProbabilisticEnsemble(2, 1, ensemble_size=3, hidden_sizes=(16,))
+    with th.no_grad():
+        ens.weights[-1][..., :2] *= 0.05  # a gently moving model, so that its linearisation is stabilisable
+    cost = LQRTerminalCost(2, 1, state_cost=(1.0, 0.5), action_cost=0.1, weight=0.3, set_point_obs=(0.2, -0.1))
+    a, b = cost.linearise(ens)
+    # Against central differences of the members' mean predicted next state.
+    point, eps, no_action = th.tensor([[0.2, -0.1]], dtype=th.float64), 1e-4, th.zeros(1, 1, dtype=th.float64)
+
+    def next_state(obs: th.Tensor, action: th.Tensor) -> th.Tensor:
+        with th.no_grad():
+            return obs[0] + ens.double().predict(obs, action)[0][:, 0, :2].mean(0)
+
+    for j in range(2):
+        step = th.zeros(1, 2, dtype=th.float64)
+        step[0, j] = eps
+        column = (next_state(point + step, no_action) - next_state(point - step, no_action)) / (2 * eps)
+        assert abs(column.numpy() - a[:, j]).max() < 1e-4
+    ens.float()
+    assert cost.fit(ens) and bool(cost.solved)
+    p = cost.cost_matrix.double().numpy() / 0.3
+    assert riccati_residual(a, b, th.diag(th.tensor([1.0, 0.5])).numpy(), [[0.1]], p) < 1e-5
+    # The cost is d^T (0.3 P) d of the deviation from the set point.
+    obs = th.tensor([[0.2, -0.1], [1.2, 0.4]])
+    d = obs - th.tensor([0.2, -0.1])
+    th.testing.assert_close(cost(obs), ((d @ cost.cost_matrix) * d).sum(-1))
+    assert cost(obs)[0] == 0.0
+
+
+def test_lqr_terminal_cost_without_a_riccati_solution_warns_and_charges_the_state_cost() -> None:
+    cost = LQRTerminalCost(2, 1, state_cost=(1.0, 2.0), action_cost=0.1, weight=0.5)
+    # A constant model: A = I and B = 0, not stabilisable.
+    with pytest.warns(UserWarning, match="no LQR solution"):
+        assert not cost.fit(constant_ensemble())
+    th.testing.assert_close(cost.cost_matrix, th.diag(th.tensor([0.5, 1.0])))
+    with pytest.raises(ValueError, match="unknown terminal_cost 'nope'"):
+        make_terminal_cost("nope", 2, 1)
+    with pytest.raises(ValueError, match="state_cost of 2 weights"):
+        make_terminal_cost(dict(state_cost=(1.0,), action_cost=0.1), 2, 1)
 
 
 def test_propagation_modes_agree_when_members_agree() -> None:

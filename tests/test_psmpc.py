@@ -118,6 +118,29 @@ def test_fit_filter_fits_only_the_transitions_it_keeps_and_survives_save_load(ti
     assert PSMPC.load(tmp_path / "named").fit_filter == "inverted_pendulum_off_rail"
 
 
+def test_terminal_cost_is_re_solved_after_every_refit_and_survives_save_load(tiny_kwargs, tmp_path) -> None:
+    capture = CaptureLog()
+    model = PSMPC("MlpPolicy", "InvertedPendulum-v5", seed=0, terminal_cost="inverted_pendulum_lqr", **tiny_kwargs)
+    cost = model.policy.terminal_cost
+    assert model.policy.evaluator.terminal_cost is cost
+    untrained = cost.cost_matrix.clone()  # the state cost itself until a fit
+    model.set_logger(Logger(folder=None, output_formats=[capture]))
+    model.learn(300)
+    fits = [values for values in capture.dumps if "train/terminal_cost_solved" in values]
+    assert model._n_updates >= 2 and fits and fits[-1]["train/terminal_cost_solved"] == 1.0
+    # P is the Riccati solution of the final model's linearisation, not the untrained diagonal.
+    solved = cost.cost_matrix.clone()
+    assert not th.allclose(solved, untrained)
+    cost.fit(model.policy.ensemble)
+    th.testing.assert_close(cost.cost_matrix, solved)
+    model.save(tmp_path / "lqr")
+    loaded = PSMPC.load(tmp_path / "lqr")
+    assert loaded.terminal_cost == "inverted_pendulum_lqr"
+    assert th.equal(loaded.policy.terminal_cost.cost_matrix, solved) and bool(loaded.policy.terminal_cost.solved)
+    obs = model.env.reset()
+    assert np.array_equal(model.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0])
+
+
 def test_the_fit_that_ends_learn_is_logged_with_its_timestep(tiny_kwargs) -> None:
     capture = CaptureLog()
     model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, **tiny_kwargs)
