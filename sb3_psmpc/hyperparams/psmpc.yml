@@ -63,6 +63,11 @@ InvertedPendulum-v5:
   # against 1 of 3 with it (fifteenth session), one seed dropping to 220 (docs/benchmarks.md, sixteenth session).
   policy_kwargs:
     net_arch: [128, 128, 128]
+  # Each plan also pays the LQR cost-to-go of the state it ends in, from the model's own linearisation about the
+  # upright, centred cart: without it a 15-step plan may leave the cart running at its rail, and 3,000-step runs
+  # balanced on 1-2 of 3 seeds (fifteenth to seventeenth sessions); with it 4 of 4 seeds scored 1000
+  # (docs/benchmarks.md, "Sample efficiency", eighteenth session).
+  terminal_cost: inverted_pendulum_lqr
 
 Reacher-v5:
   n_timesteps: 5000
