@@ -271,8 +271,8 @@ class TrajectoryEvaluator:
                 if self.terminal_cost is not None:
                     ends_here = alive if t == horizon - 1 else alive & done.reshape(alive.shape).bool()
                 alive = alive & ~done.reshape(alive.shape).bool()
-            if ends_here is not None:
-                cost = self._check_reward(self.terminal_cost(flat_next), rows, "terminal_cost").reshape(alive.shape)  # type: ignore[misc]
+            if ends_here is not None and self.terminal_cost is not None:
+                cost = self._check_reward(self.terminal_cost(flat_next), rows, "terminal_cost").reshape(alive.shape)
                 returns = returns - th.where(ends_here, cost, th.zeros((), device=device))
             state, next_state = next_state, state
         # Rows the model computed (the first step's shared inputs once), as the planner benchmark's roofline counts them.
