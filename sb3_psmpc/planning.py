@@ -408,7 +408,7 @@ class LQRTerminalCost(nn.Module):
 #: keyword arguments of :class:`LQRTerminalCost`. ``inverted_pendulum_lqr``: InvertedPendulum-v5 about the upright
 #: cart at the centre; Q weighs cart position and pole angle 1, their velocities 0.1, R = 0.1. The weight 0.3 was
 #: screened on two saved models that fell or hit the rail under every other planner variant tried: both kept 5 of 5
-#: episodes to 500 steps with it. Trained with it (the YAML), seeds 0-3 scored 1000 at 3,000 steps, against 1-2 of 3
+#: episodes to 500 steps with it. Trained with it (the YAML), seeds 0-5 scored 1000 at 3,000 steps, against 1-2 of 3
 #: seeds above 950 without it (docs/benchmarks.md, "Sample efficiency", eighteenth session).
 TERMINAL_COSTS: dict[str, dict[str, Any]] = {
     "inverted_pendulum_lqr": dict(state_cost=(1.0, 1.0, 0.1, 0.1), action_cost=0.1, weight=0.3),

@@ -65,7 +65,7 @@ InvertedPendulum-v5:
     net_arch: [128, 128, 128]
   # Each plan also pays the LQR cost-to-go of the state it ends in, from the model's own linearisation about the
   # upright, centred cart: without it a 15-step plan may leave the cart running at its rail, and 3,000-step runs
-  # balanced on 1-2 of 3 seeds (fifteenth to seventeenth sessions); with it 4 of 4 seeds scored 1000
+  # balanced on 1-2 of 3 seeds (fifteenth to seventeenth sessions); with it seeds 0-5 scored 1000
   # (docs/benchmarks.md, "Sample efficiency", eighteenth session).
   terminal_cost: inverted_pendulum_lqr
 
