@@ -27,6 +27,7 @@ from torch import nn
 
 from sb3_psmpc.control.lqr import dlqr
 from sb3_psmpc.dynamics import PlanningWeights, ProbabilisticEnsemble
+from sb3_psmpc.rewards import resolve_named
 
 __all__ = [
     "PROPAGATIONS",
@@ -35,6 +36,7 @@ __all__ = [
     "LQRTerminalCost",
     "TERMINAL_COSTS",
     "make_terminal_cost",
+    "resolve_terminal_cost",
     "CEMOptimizer",
     "ICEMOptimizer",
     "RandomShootingOptimizer",
@@ -268,9 +270,10 @@ class TrajectoryEvaluator:
             else:
                 returns = returns + th.where(alive, reward.reshape(alive.shape), th.zeros((), device=device))
                 done = self._check_reward(self.termination_fn(flat_obs, flat_act, flat_next), rows, "termination_fn")
+                done = done.reshape(alive.shape).bool()
                 if self.terminal_cost is not None:
-                    ends_here = alive if t == horizon - 1 else alive & done.reshape(alive.shape).bool()
-                alive = alive & ~done.reshape(alive.shape).bool()
+                    ends_here = alive if t == horizon - 1 else alive & done
+                alive = alive & ~done
             if ends_here is not None and self.terminal_cost is not None:
                 cost = self._check_reward(self.terminal_cost(flat_next), rows, "terminal_cost").reshape(alive.shape)
                 returns = returns - th.where(ends_here, cost, th.zeros((), device=device))
@@ -415,21 +418,19 @@ TERMINAL_COSTS: dict[str, dict[str, Any]] = {
 }
 
 
-def make_terminal_cost(spec: str | dict[str, Any] | None, obs_dim: int, action_dim: int) -> LQRTerminalCost | None:
-    """An :class:`LQRTerminalCost` from a name in :data:`TERMINAL_COSTS` or a dict of its keyword arguments."""
-    if spec is None:
-        return None
-    if isinstance(spec, str):
-        if spec not in TERMINAL_COSTS:
-            raise ValueError(
-                f"unknown terminal_cost {spec!r}: known names are {sorted(TERMINAL_COSTS)}, or pass a dict "
-                "of LQRTerminalCost's keyword arguments"
-            )
-        spec = TERMINAL_COSTS[spec]
-    if not isinstance(spec, dict):
+def resolve_terminal_cost(spec: str | dict[str, Any] | None) -> dict[str, Any] | None:
+    """The keyword arguments of :class:`LQRTerminalCost` that ``spec`` names (:data:`TERMINAL_COSTS`) or holds."""
+    kwargs = resolve_named(spec, TERMINAL_COSTS, "terminal_cost") if isinstance(spec, str) else spec
+    if kwargs is not None and not isinstance(kwargs, dict):
         names = sorted(TERMINAL_COSTS)
         raise ValueError(f"terminal_cost must be None, a name in {names} or a dict, got {type(spec).__name__}")
-    return LQRTerminalCost(obs_dim, action_dim, **spec)
+    return kwargs
+
+
+def make_terminal_cost(spec: str | dict[str, Any] | None, obs_dim: int, action_dim: int) -> LQRTerminalCost | None:
+    """An :class:`LQRTerminalCost` from a name in :data:`TERMINAL_COSTS` or a dict of its keyword arguments."""
+    kwargs = resolve_terminal_cost(spec)
+    return None if kwargs is None else LQRTerminalCost(obs_dim, action_dim, **kwargs)
 
 
 @dataclass

@@ -30,7 +30,7 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_psmpc.buffers import LabelChunk, TransitionBuffer, Transitions
 from sb3_psmpc.dynamics import MIN_FIT_TRANSITIONS, check_fit_options
-from sb3_psmpc.planning import TERMINAL_COSTS, make_terminal_cost
+from sb3_psmpc.planning import resolve_terminal_cost
 from sb3_psmpc.policies import LABEL_WARM_STARTS, ActorPolicy, MPCPolicy, PlanState
 from sb3_psmpc.rewards import (
     GoalEnvReward,
@@ -306,8 +306,7 @@ class PSMPC(BaseAlgorithm):
         self.termination_fn = termination_fn
         resolve_fit_filter(fit_filter)  # an unknown name fails here, not at the first refit
         self.fit_filter = fit_filter
-        if isinstance(terminal_cost, str) and terminal_cost not in TERMINAL_COSTS:
-            make_terminal_cost(terminal_cost, 0, 0)  # raises the error that lists the known names
+        resolve_terminal_cost(terminal_cost)  # an unknown name fails here, not when the policy is built
         self.terminal_cost = terminal_cost
         self.learn_reward = learn_reward
         self.planning_dtype = planning_dtype

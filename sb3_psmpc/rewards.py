@@ -239,8 +239,9 @@ PLANNING_TERMINATIONS: dict[str, TransitionFn] = {"inverted_pendulum_rail": inve
 FIT_FILTERS: dict[str, FitFilter] = {"inverted_pendulum_off_rail": inverted_pendulum_off_rail}
 
 
-def _resolve_named(value: Any, registry: dict[str, Any], what: str) -> Any:
-    """``value`` if a callable (or ``None``), else the entry of ``registry`` it names."""
+def resolve_named(value: Any, registry: dict[str, Any], what: str) -> Any:
+    """``value`` if a callable (or ``None``), else the entry of ``registry`` it names (every name look-up of the
+    package: rewards, terminations, fit filters, terminal costs)."""
     if value is None or callable(value):
         return value
     if value not in registry:
@@ -250,17 +251,17 @@ def _resolve_named(value: Any, registry: dict[str, Any], what: str) -> Any:
 
 def resolve_fit_filter(fit_filter: FitFilter | str | None) -> FitFilter | None:
     """A callable as given, or the fit filter named by a string (see :data:`FIT_FILTERS`)."""
-    return _resolve_named(fit_filter, FIT_FILTERS, "fit_filter")
+    return resolve_named(fit_filter, FIT_FILTERS, "fit_filter")
 
 
 def resolve_termination_fn(termination_fn: TransitionFn | str | None) -> TransitionFn | None:
     """A callable as given, or the planning termination named by a string (see :data:`PLANNING_TERMINATIONS`)."""
-    return _resolve_named(termination_fn, PLANNING_TERMINATIONS, "termination_fn")
+    return resolve_named(termination_fn, PLANNING_TERMINATIONS, "termination_fn")
 
 
 def resolve_reward_fn(reward_fn: TransitionFn | str | None) -> TransitionFn | None:
     """A callable as given, or the planning reward named by a string (see :data:`PLANNING_REWARDS`)."""
-    return _resolve_named(reward_fn, PLANNING_REWARDS, "reward_fn")
+    return resolve_named(reward_fn, PLANNING_REWARDS, "reward_fn")
 
 
 def register_reward(

@@ -104,7 +104,7 @@ def test_fit_filter_of_the_wrong_shape_or_unknown_name(tiny_kwargs) -> None:
 
 
 def test_terminal_cost_of_an_unknown_name_or_the_wrong_size() -> None:
-    with pytest.raises(ValueError, match=r"unknown terminal_cost 'lqr': known names are \['inverted_pendulum_lqr'\]"):
+    with pytest.raises(ValueError, match=r"Unknown terminal_cost name 'lqr'; known names: \['inverted_pendulum_lqr'\]"):
         PSMPC("MlpPolicy", "InvertedPendulum-v5", terminal_cost="lqr", _init_setup_model=False)
     # Pendulum-v1 observes 3 numbers: InvertedPendulum's 4 state weights do not fit it.
     with pytest.raises(ValueError, match=r"state_cost of 3 weights >= 0"):

@@ -217,7 +217,7 @@ def test_lqr_terminal_cost_without_a_riccati_solution_warns_and_charges_the_stat
     with pytest.warns(UserWarning, match="no LQR solution"):
         assert not cost.fit(constant_ensemble())
     th.testing.assert_close(cost.cost_matrix, th.diag(th.tensor([0.5, 1.0])))
-    with pytest.raises(ValueError, match="unknown terminal_cost 'nope'"):
+    with pytest.raises(ValueError, match="Unknown terminal_cost name 'nope'"):
         make_terminal_cost("nope", 2, 1)
     with pytest.raises(ValueError, match="state_cost of 2 weights"):
         make_terminal_cost(dict(state_cost=(1.0,), action_cost=0.1), 2, 1)
