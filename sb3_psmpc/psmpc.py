@@ -123,7 +123,8 @@ class PSMPC(BaseAlgorithm):
     :param terminal_cost: charge each planned particle the LQR cost-to-go of the state its horizon (or its
         termination) ends in, ``P`` re-solved on the model's linearisation after every refit: a name in
         ``sb3_psmpc.planning.TERMINAL_COSTS`` (``"inverted_pendulum_lqr"``), a dict of
-        :class:`~sb3_psmpc.planning.LQRTerminalCost`'s keyword arguments, or ``None`` (no terminal cost)
+        :class:`~sb3_psmpc.planning.LQRTerminalCost`'s keyword arguments, or ``None`` (no terminal cost). It holds no
+        trained weights, so ``load(path, terminal_cost=...)`` may add one (solved on the loaded ensemble) or drop one
     :param learn_reward: make the ensemble predict the reward; ``None``: only when no reward function is known
         (resolved when the model is built, and saved resolved, so that a load builds the head its weights fit)
     :param planning_dtype: the planner's matmul dtype: ``"auto"`` (bfloat16 on a CPU with native bf16 matmuls,
@@ -913,6 +914,39 @@ class PSMPC(BaseAlgorithm):
         if self.policy.actor is not None:
             names.append("policy.actor.optimizer")
         return names, []
+
+    def set_parameters(
+        self,
+        load_path_or_dict: str | dict[str, Any],
+        exact_match: bool = True,
+        device: th.device | str = "auto",
+    ) -> None:
+        """SB3's ``set_parameters``, which also lets ``load(..., terminal_cost=...)`` add or drop a terminal cost.
+
+        A terminal cost holds no trained weights, only its set point and the cost-to-go solved from the model: a
+        file saved without one gets a fresh one, solved here on the loaded ensemble; a file's cost is dropped when
+        the model being loaded into has none. Every other missing or unexpected weight still fails
+        ``exact_match``.
+        """
+        if isinstance(load_path_or_dict, dict):
+            params = dict(load_path_or_dict)
+        else:
+            _, params, _ = load_from_zip_file(load_path_or_dict, device=device, load_data=False)
+        solve_terminal_cost = False
+        policy_params = params.get("policy")
+        if policy_params is not None:
+            prefix = "terminal_cost."
+            saved_keys = [key for key in policy_params if key.startswith(prefix)]
+            if self.policy.terminal_cost is None and saved_keys:
+                policy_params = {key: value for key, value in policy_params.items() if not key.startswith(prefix)}
+            elif self.policy.terminal_cost is not None and not saved_keys:
+                fresh = {prefix + key: value for key, value in self.policy.terminal_cost.state_dict().items()}
+                policy_params = {**policy_params, **fresh}
+                solve_terminal_cost = True
+            params["policy"] = policy_params
+        super().set_parameters(params, exact_match=exact_match, device=device)
+        if solve_terminal_cost and self.policy.ensemble.fitted:
+            self.policy.fit_terminal_cost()
 
     def save_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
         """Pickle the transition buffer, with the distillation labels it holds (used by

@@ -139,6 +139,15 @@ def test_terminal_cost_is_re_solved_after_every_refit_and_survives_save_load(tin
     assert th.equal(loaded.policy.terminal_cost.cost_matrix, solved) and bool(loaded.policy.terminal_cost.solved)
     obs = model.env.reset()
     assert np.array_equal(model.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0])
+    # It holds no trained weights, so load can drop a file's terminal cost, or add one to a file saved without.
+    without = PSMPC.load(tmp_path / "lqr", terminal_cost=None)
+    assert without.policy.terminal_cost is None and without.policy.evaluator.terminal_cost is None
+    without.predict(obs, deterministic=True)
+    without.save(tmp_path / "none")
+    added = PSMPC.load(tmp_path / "none", terminal_cost="inverted_pendulum_lqr")
+    th.testing.assert_close(added.policy.terminal_cost.cost_matrix, solved)  # solved on the loaded ensemble
+    assert bool(added.policy.terminal_cost.solved)
+    assert np.array_equal(added.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
 
 
 def test_the_fit_that_ends_learn_is_logged_with_its_timestep(tiny_kwargs) -> None:
