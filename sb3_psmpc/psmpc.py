@@ -30,7 +30,7 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_psmpc.buffers import LabelChunk, TransitionBuffer, Transitions
 from sb3_psmpc.dynamics import MIN_FIT_TRANSITIONS, check_fit_options
-from sb3_psmpc.planning import resolve_terminal_cost
+from sb3_psmpc.planning import cpu_has_native_bf16, resolve_terminal_cost
 from sb3_psmpc.policies import LABEL_WARM_STARTS, ActorPolicy, MPCPolicy, PlanState
 from sb3_psmpc.rewards import (
     GoalEnvReward,
@@ -130,7 +130,8 @@ class PSMPC(BaseAlgorithm):
     :param planning_dtype: the planner's matmul dtype: ``"auto"`` (bfloat16 on a CPU with native bf16 matmuls,
         AMX or AVX512-BF16, where it was measured 1.6-2.5x faster and close to fp32 on trained models; float32
         elsewhere), ``"float32"`` or ``"bfloat16"``.
-        Sensitive planners may need fp32: InvertedPendulum-v5's YAML pins it (docs/benchmarks.md)
+        Sensitive planners may need fp32: InvertedPendulum-v5's YAML pins it (docs/benchmarks.md). ``"bfloat16"`` on
+        a CPU without native bf16 warns: torch emulates it there, 13x slower than fp32 on an AVX2-only CPU
     :param distill: guided policy optimization (Sec. IV-C): also train an :class:`ActorPolicy` on planner labels,
         alternating MPC episodes with actor episodes whose transitions feed the model too
     :param actor_episodes_per_iter: actor episodes after each MPC episode (Algorithm 2, lines 9-12)
@@ -453,6 +454,15 @@ class PSMPC(BaseAlgorithm):
         self._planned_in_episode = np.zeros(n_envs, dtype=bool)
         self.policy = self.policy_class(self.observation_space, self.action_space, self.lr_schedule, **policy_kwargs)
         self.policy = self.policy.to(self.device)
+        if self.policy.planning_dtype == "bfloat16" and self.device.type == "cpu" and not cpu_has_native_bf16():
+            # "auto" would pick float32 here; a forced (or saved) bfloat16 would plan many times slower, silently.
+            warnings.warn(
+                "planning_dtype='bfloat16' on a CPU without native bf16 matmuls (no AMX or AVX512-BF16): torch emulates "
+                "them, and on such a CPU (AVX2 only) the 7-DoF arm's planner took 2.85 s per action against 0.22 s in "
+                "float32 (docs/benchmarks.md, nineteenth session). Pass planning_dtype='auto' or 'float32' to plan in "
+                "float32 here",
+                stacklevel=2,
+            )
 
     # ------------------------------------------------------------------ Algorithm 2
     def learn(

@@ -80,6 +80,24 @@ def test_psmpc_plans_in_auto_dtype_unless_told_otherwise(tmp_path: Path) -> None
     assert forced.policy.evaluator.prepare_weights(None, th.device("cpu")).dtype == th.float32
 
 
+@pytest.mark.parametrize("native", [False, True])
+def test_forced_bf16_on_a_cpu_without_native_bf16_warns(native: bool, monkeypatch: pytest.MonkeyPatch) -> None:
+    import warnings
+
+    import gymnasium as gym
+
+    from sb3_psmpc import PSMPC, psmpc
+
+    monkeypatch.setattr(psmpc, "cpu_has_native_bf16", lambda: native)
+    small = {"horizon": 3, "population_size": 8, "num_elites": 2, "cem_iterations": 1, "num_particles": 5}
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        PSMPC("MlpPolicy", gym.make("Pendulum-v1"), planning_dtype="bfloat16", **small)
+        PSMPC("MlpPolicy", gym.make("Pendulum-v1"), planning_dtype="float32", **small)
+    emulated = [w for w in caught if "without native bf16" in str(w.message)]
+    assert len(emulated) == (0 if native else 1)
+
+
 @pytest.mark.parametrize("propagation", ["tsinf", "ts1", "expectation", "fixed"])
 def test_many_envs_shapes_and_per_env_equivalence(propagation: str) -> None:
     ens = small_ensemble()
