@@ -417,6 +417,14 @@ class PSMPC(BaseAlgorithm):
             self._check_reward_fn(resolve_reward_fn(self.reward_fn), "reward_fn")
         if self.termination_fn is not None:
             self._check_reward_fn(resolve_termination_fn(self.termination_fn), "termination_fn")
+        fit_filter = resolve_fit_filter(self.fit_filter)
+        if fit_filter is not None:  # a wrong mask fails now, not at the first refit after learning_starts
+            # A generator of its own: sampling the spaces would move the random phase's actions for this seed.
+            rng = np.random.default_rng(0)
+            assert isinstance(self.observation_space, spaces.Box) and isinstance(self.action_space, spaces.Box)
+            obs = rng.standard_normal((4, *self.observation_space.shape)).astype(np.float32)
+            actions = rng.uniform(self.action_space.low, self.action_space.high, (4, *self.action_space.shape))
+            _fit_filter_mask(fit_filter, obs, actions.astype(np.float32), obs.copy())
         self.replay_buffer = TransitionBuffer(
             self.buffer_size, self.observation_space, self.action_space, device="cpu", n_envs=self.n_envs
         )
@@ -714,11 +722,7 @@ class PSMPC(BaseAlgorithm):
         if fit_filter is None:
             return data
         n = len(data.obs)
-        keep = np.asarray(fit_filter(data.obs, data.actions, data.next_obs))
-        if keep.shape != (n,) or keep.dtype != np.bool_:
-            raise ValueError(
-                f"fit_filter must return a bool mask of shape ({n},) for {n} transitions, got {keep.dtype} {keep.shape}"
-            )
+        keep = _fit_filter_mask(fit_filter, data.obs, data.actions, data.next_obs)
         if keep.sum() < MIN_FIT_TRANSITIONS:
             raise ValueError(
                 f"fit_filter kept {int(keep.sum())} of {n} transitions: a fit needs at least {MIN_FIT_TRANSITIONS}"
@@ -1067,6 +1071,17 @@ class PSMPC(BaseAlgorithm):
         # and refuse it, instead of planning on it as if it were raw.
         vec_normalize = getattr(self, "_vec_normalize_env", None)
         self._env_normalizes_obs = vec_normalize is not None and bool(vec_normalize.norm_obs)
+
+
+def _fit_filter_mask(fit_filter: Any, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
+    """``fit_filter``'s mask of the transitions to fit on, checked to be one bool per transition."""
+    n = len(obs)
+    keep = np.asarray(fit_filter(obs, actions, next_obs))
+    if keep.shape != (n,) or keep.dtype != np.bool_:
+        raise ValueError(
+            f"fit_filter must return a bool mask of shape ({n},) for {n} transitions, got {keep.dtype} {keep.shape}"
+        )
+    return keep
 
 
 class MPC(PSMPC):
