@@ -93,7 +93,7 @@ def test_fit_filter_of_the_wrong_shape_or_unknown_name(tiny_kwargs) -> None:
     def per_dim(obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
         return np.abs(obs) < 1  # (N, 2) instead of (N,)
 
-    # Refused when the model is built (tried on 4 transitions sampled from the spaces), not at the first refit.
+    # Refused when the model is built (tried on 4 made-up transitions of the spaces' shapes), not at the first refit.
     with pytest.raises(ValueError, match=r"fit_filter must return a bool mask of shape \(4,\) for 4 transitions"):
         PSMPC("MlpPolicy", PointEnv(), reward_fn=point_reward, fit_filter=per_dim, **tiny_kwargs)
     nothing = PSMPC("MlpPolicy", PointEnv(), reward_fn=point_reward, fit_filter=lambda o, a, n: o[:, 0] > 100, **tiny_kwargs)
