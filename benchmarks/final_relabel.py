@@ -4,7 +4,10 @@ Each run trains PSMPC with ``distill=True`` (the env's YAML plus ``--overrides``
 2's own last fit, evaluates the planner and the actor (the harness's seeded deterministic episodes), then calls
 ``relabel_with_final_planner(--states)``: the buffer's most recent states labelled by the final planner along
 their episodes, and the actor refitted on them alone. The actor is evaluated again from the same start states.
-Fractions are from the random policy's return on those start states, as in ``benchmarks/distill.py``.
+Then the actor is put back as it was before that refit and refitted on the same final labels together with every
+label the run kept (``refit_actor("kept")``, what ``final_relabel_fit="kept"`` does), and evaluated a third time:
+two refits of one labelling. Fractions are from the random policy's return on those start states, as in
+``benchmarks/distill.py``.
 
     python benchmarks/final_relabel.py --env InvertedPendulum-v5 --seeds 0 1 2 --states 3000 --out results/final_relabel
 """
@@ -12,6 +15,7 @@ Fractions are from the random policy's return on those start states, as in ``ben
 from __future__ import annotations
 
 import argparse
+import copy
 import csv
 import json
 import os
@@ -45,10 +49,20 @@ def run(env_id: str, seed: int, budget: int, states: int, n_eval: int, overrides
     train_s = time.perf_counter() - began
     planner = float(np.mean(seeded_evaluation(model.policy, eval_env, seed, n_eval)))
     actor_before = float(np.mean(seeded_evaluation(model.actor, eval_env, seed, n_eval)))
+    # What the "kept" refit must start from: the actor, its optimiser, D' and the actor-fit clock before the first
+    # refit (the clock ages D' under label_max_age).
+    actor_weights, actor_optimizer = copy.deepcopy(model.actor.state_dict()), copy.deepcopy(model.actor.optimizer.state_dict())
+    chunks_before, fits_before = list(model.replay_buffer.label_chunks), model._actor_fits
     began = time.perf_counter()
-    model.relabel_with_final_planner(states)
+    model.relabel_with_final_planner(states, fit_on="final")
     relabel_s = time.perf_counter() - began
     actor_after = float(np.mean(seeded_evaluation(model.actor, eval_env, seed, n_eval)))
+    model.actor.load_state_dict(actor_weights)
+    model.actor.optimizer.load_state_dict(actor_optimizer)
+    model.replay_buffer.label_chunks = chunks_before + [model.replay_buffer.label_chunks[-1]]
+    model._actor_fits = fits_before
+    model.refit_actor("kept")
+    actor_after_kept = float(np.mean(seeded_evaluation(model.actor, eval_env, seed, n_eval)))
     base = random_return(env_id, n_eval, seed)
     row = dict(
         env_id=env_id,
@@ -58,9 +72,11 @@ def run(env_id: str, seed: int, budget: int, states: int, n_eval: int, overrides
         planner=planner,
         actor_before=actor_before,
         actor_after=actor_after,
+        actor_after_kept=actor_after_kept,
         random=base,
         fraction_before=fraction_from_random(actor_before, planner, base),
         fraction_after=fraction_from_random(actor_after, planner, base),
+        fraction_after_kept=fraction_from_random(actor_after_kept, planner, base),
         train_s=train_s,
         relabel_s=relabel_s,
     )
@@ -91,12 +107,16 @@ def main(argv: list[str] | None = None) -> None:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
-    print("| seed | planner | actor before | actor after | random | fraction before | after | train s | relabel s |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    print(
+        "| seed | planner | actor before | after (final labels) | after (kept labels) | random | fraction before | "
+        "final | kept | train s | relabel s |"
+    )
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for r in rows:
         print(
-            f"| {r['seed']} | {r['planner']:.1f} | {r['actor_before']:.1f} | {r['actor_after']:.1f} | {r['random']:.1f} | "
-            f"{r['fraction_before']:.2f} | {r['fraction_after']:.2f} | {r['train_s']:.0f} | {r['relabel_s']:.0f} |"
+            f"| {r['seed']} | {r['planner']:.1f} | {r['actor_before']:.1f} | {r['actor_after']:.1f} | "
+            f"{r['actor_after_kept']:.1f} | {r['random']:.1f} | {r['fraction_before']:.2f} | {r['fraction_after']:.2f} | "
+            f"{r['fraction_after_kept']:.2f} | {r['train_s']:.0f} | {r['relabel_s']:.0f} |"
         )
 
 

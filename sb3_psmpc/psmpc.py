@@ -48,6 +48,7 @@ SelfPSMPC = TypeVar("SelfPSMPC", bound="PSMPC")
 EXPLORATIONS = ("thompson", "none")
 RELABEL_MODES = ("ensemble-mean", "member", "executed", "executed+ensemble-mean", "executed+member")
 LABEL_SOURCES = ("buffer", "actor")
+FINAL_RELABEL_FITS = ("final", "kept")
 
 
 def _env_id(env: GymEnv | str | None) -> str | None:
@@ -165,6 +166,10 @@ class PSMPC(BaseAlgorithm):
         came from the planners of earlier models. ``0`` (default) ends with Algorithm 2's last fit. Costs one plan
         per state: 3,000 InvertedPendulum-v5 states took 289-557 s on one thread beside two to four other runs
         (docs/benchmarks.md, "Distillation", fifteenth session)
+    :param final_relabel_fit: what the actor is refitted on after the final relabelling: ``"final"`` (the final
+        planner's labels alone) or ``"kept"`` (those plus every earlier label ``label_max_age`` keeps). On a
+        goal-reaching task the final labels cover the goals of their few episodes only (3,000 states of the
+        7-DoF arm are its last 20 goals), while the whole data set holds every goal the run saw
     :param plan_with_actor: every plan also scores the actor's own action sequence as one more candidate of each
         CEM iteration (TD-MPC2's policy prior), so the planner keeps what the actor does when the model rates it
         higher than anything the search found; needs ``distill=True``
@@ -229,6 +234,7 @@ class PSMPC(BaseAlgorithm):
         label_warm_start: str = "none",
         plan_with_actor: bool = False,
         final_relabel_states: int = 0,
+        final_relabel_fit: str = "final",
         policy_kwargs: dict[str, Any] | None = None,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
@@ -339,6 +345,9 @@ class PSMPC(BaseAlgorithm):
                 "only with distill=True"
             )
         self.final_relabel_states = final_relabel_states
+        if final_relabel_fit not in FINAL_RELABEL_FITS:
+            raise ValueError(f"final_relabel_fit must be one of {FINAL_RELABEL_FITS}, got {final_relabel_fit!r}")
+        self.final_relabel_fit = final_relabel_fit
         self._act_with = "planner"
         # D' (labelled states, in chunks tagged by the actor fit they were made before) and the DAgger states of
         # label_from="actor" live in the replay buffer; this counts the actor's fits, the chunks' clock.
@@ -775,35 +784,47 @@ class PSMPC(BaseAlgorithm):
             labels = self.policy.label_states(states, self.relabel.removeprefix("executed+"), warm_start=self.label_warm_start)
             self.logger.record("time/label_time_per_state", (time.perf_counter() - began) / len(states))
             self._add_labels(states, labels)
-        buffer = self.replay_buffer
-        buffer.actor_states = []  # DAgger states are labelled once, by the planner current at this fit
-        if self.label_max_age is not None:
-            max_age = self.label_max_age
-            buffer.label_chunks = [c for c in buffer.label_chunks if self._actor_fits - c.made_at < max_age]
+        self.replay_buffer.actor_states = []  # DAgger states are labelled once, by the planner current at this fit
+        self._drop_aged_labels()
         self._actor_fits += 1
-        if not buffer.label_chunks:
+        if not self.replay_buffer.label_chunks:
             return
-        dataset_states = np.concatenate([c.states for c in buffer.label_chunks])
-        dataset_labels = np.concatenate([c.labels for c in buffer.label_chunks])
-        nll = self.policy.actor.fit(dataset_states, dataset_labels, self.actor_epochs, self.actor_batch_size)
+        nll, n_states = self._fit_actor_on(self.replay_buffer.label_chunks)
         self.logger.record("train/actor_nll", nll)
-        self.logger.record("train/actor_dataset_size", len(dataset_states))
+        self.logger.record("train/actor_dataset_size", n_states)
 
-    def relabel_with_final_planner(self, max_states: int) -> float:
-        """Label the buffer's most recent states with the current planner and refit the actor on those labels alone.
+    def _drop_aged_labels(self) -> None:
+        if self.label_max_age is not None:
+            max_age, buffer = self.label_max_age, self.replay_buffer
+            buffer.label_chunks = [c for c in buffer.label_chunks if self._actor_fits - c.made_at < max_age]
+
+    def _fit_actor_on(self, chunks: list[LabelChunk]) -> tuple[float, int]:
+        """Fit the actor on the labels of ``chunks`` (Eq. 7): its last epoch's NLL, and the states it saw."""
+        assert self.policy.actor is not None
+        states = np.concatenate([c.states for c in chunks])
+        labels = np.concatenate([c.labels for c in chunks])
+        return self.policy.actor.fit(states, labels, self.actor_epochs, self.actor_batch_size), len(states)
+
+    def relabel_with_final_planner(self, max_states: int, fit_on: str | None = None) -> float:
+        """Label the buffer's most recent states with the current planner and refit the actor on those labels.
 
         The states are the last ``max_states`` of D (whole episodes from the newest back: the planner's and the
         actor's), each episode walked in time order by :meth:`MPCPolicy.label_episodes`, so that a label is the
         action of a warm-started plan in mid-episode. The labels join D' as one chunk (a later ``learn`` keeps
-        them), but this fit uses them alone: the older chunks hold the actions of earlier models' planners.
+        them). The refit uses them alone (``fit_on="final"``: the older chunks hold the actions of earlier models'
+        planners) or together with every older label D' keeps (``"kept"``), as :meth:`refit_actor` says.
 
         :param max_states: states to label at most
+        :param fit_on: ``"final"`` or ``"kept"``; ``None`` takes the model's ``final_relabel_fit``
         :return: the actor's NLL after the fit (last epoch)
         """
         if self.policy.actor is None:
             raise ValueError("relabel_with_final_planner needs a distilled actor (distill=True)")
         if not self.policy.ensemble.fitted:
             raise ValueError("relabel_with_final_planner needs a fitted model: call learn() first")
+        fit_on = self.final_relabel_fit if fit_on is None else fit_on
+        if fit_on not in FINAL_RELABEL_FITS:
+            raise ValueError(f"fit_on must be one of {FINAL_RELABEL_FITS}, got {fit_on!r}")
         began = time.perf_counter()
         episodes = self.replay_buffer.recent_episodes(max_states)
         if not episodes:
@@ -814,11 +835,30 @@ class PSMPC(BaseAlgorithm):
         states = np.concatenate(episodes)
         labels = np.concatenate(self.policy.label_episodes(episodes))
         self._add_labels(states, labels)
-        nll = self.policy.actor.fit(states, labels, self.actor_epochs, self.actor_batch_size)
+        nll = self.refit_actor(fit_on)
+        self.logger.record("time/final_relabel_s", time.perf_counter() - began)
+        return nll
+
+    def refit_actor(self, fit_on: str = "kept") -> float:
+        """One more actor fit on D' as it stands, with no new labels: on its newest chunk of labels alone
+        (``"final"``, after :meth:`relabel_with_final_planner` the final planner's) or on every chunk that
+        ``label_max_age`` keeps (``"kept"``). It counts as an actor fit (the clock ``label_max_age`` ages by).
+
+        :param fit_on: ``"final"`` or ``"kept"``
+        :return: the actor's NLL after the fit (last epoch)
+        """
+        if self.policy.actor is None:
+            raise ValueError("refit_actor needs a distilled actor (distill=True)")
+        if fit_on not in FINAL_RELABEL_FITS:
+            raise ValueError(f"fit_on must be one of {FINAL_RELABEL_FITS}, got {fit_on!r}")
+        if not self.replay_buffer.label_chunks:
+            raise ValueError("refit_actor fits on the labels of D', and it holds none: call learn() first")
+        self._drop_aged_labels()
+        chunks = self.replay_buffer.label_chunks
+        nll, n_states = self._fit_actor_on(chunks[-1:] if fit_on == "final" else chunks)
         self._actor_fits += 1
         self.logger.record("train/actor_final_nll", nll)
-        self.logger.record("train/actor_final_states", len(states))
-        self.logger.record("time/final_relabel_s", time.perf_counter() - began)
+        self.logger.record("train/actor_final_states", n_states)
         return nll
 
     def _states_to_label(self, rng: np.random.Generator) -> np.ndarray:

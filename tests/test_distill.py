@@ -533,3 +533,30 @@ def test_final_relabel_refits_the_actor_on_the_final_planners_labels_of_recent_s
             PSMPC("MlpPolicy", "Pendulum-v1", distill=True, final_relabel_states=bad)
     with pytest.raises(ValueError, match="distill=True"):
         PSMPC("MlpPolicy", "Pendulum-v1", final_relabel_states=10)
+
+
+def test_final_relabel_fit_kept_refits_on_the_final_labels_and_every_label_kept(tiny_kwargs, monkeypatch) -> None:
+    fitted_sizes: list[int] = []
+    original_fit = ActorPolicy.fit
+
+    def recording_fit(self, states, labels, *args, **kwargs):  # type: ignore[no-untyped-def]
+        fitted_sizes.append(len(states))
+        return original_fit(self, states, labels, *args, **kwargs)
+
+    monkeypatch.setattr(ActorPolicy, "fit", recording_fit)
+    kwargs = dict(distill=True, relabel="executed+member", label_states_per_iter=4, actor_epochs=3, **tiny_kwargs)
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=5, final_relabel_states=300, final_relabel_fit="kept", **kwargs)
+    model.learn(650)
+    chunks = model.replay_buffer.label_chunks
+    assert len(chunks) > 2 and len(chunks[-1].states) == 300
+    # The last fit saw the final labels and every earlier one (label_max_age=None keeps them all).
+    assert fitted_sizes[-1] == sum(len(c.states) for c in chunks) > 300
+    # The same data set refitted on its newest chunk alone: the final labels only.
+    model.refit_actor("final")
+    assert fitted_sizes[-1] == 300
+    with pytest.raises(ValueError, match="final_relabel_fit"):
+        PSMPC("MlpPolicy", "Pendulum-v1", distill=True, final_relabel_fit="all")
+    with pytest.raises(ValueError, match="fit_on"):
+        model.refit_actor("everything")
+    with pytest.raises(ValueError, match="holds none"):
+        PSMPC("MlpPolicy", "Pendulum-v1", distill=True, **tiny_kwargs).refit_actor()
