@@ -30,7 +30,9 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from distill import BUDGETS, fraction_from_random, random_return  # noqa: E402
 
 
-def run(env_id: str, seed: int, budget: int, states: int, n_eval: int, overrides: dict[str, Any]) -> dict[str, Any]:
+def run(
+    env_id: str, seed: int, budget: int, states: int, n_eval: int, overrides: dict[str, Any], save_dir: str | None = None
+) -> dict[str, Any]:
     import torch as th
     from stable_baselines3.common.env_util import make_vec_env
 
@@ -47,6 +49,10 @@ def run(env_id: str, seed: int, budget: int, states: int, n_eval: int, overrides
     began = time.perf_counter()
     model.learn(budget)
     train_s = time.perf_counter() - began
+    if save_dir is not None:  # the trained model and its D (with D'), to refit the actor again without retraining
+        stem = os.path.join(save_dir, f"{env_id.replace('/', '_')}_{seed}")
+        model.save(stem + ".zip")
+        model.save_replay_buffer(stem + "_buffer.pkl")
     planner = float(np.mean(seeded_evaluation(model.policy, eval_env, seed, n_eval)))
     actor_before = float(np.mean(seeded_evaluation(model.actor, eval_env, seed, n_eval)))
     # What the "kept" refit must start from: the actor, its optimiser, D' and the actor-fit clock before the first
@@ -94,9 +100,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--overrides", type=json.loads, default={}, help="JSON kwargs for PSMPC")
     parser.add_argument("--out", default="results/final_relabel")
+    parser.add_argument("--save", action="store_true", help="save each trained model and replay buffer in --out/models")
     args = parser.parse_args(argv)
     budget = args.budget or BUDGETS[args.env]
-    jobs = [(args.env, seed, budget, args.states, args.n_eval_episodes, args.overrides) for seed in args.seeds]
+    save_dir = os.path.join(args.out, "models") if args.save else None
+    if save_dir is not None:
+        os.makedirs(save_dir, exist_ok=True)
+    jobs = [(args.env, seed, budget, args.states, args.n_eval_episodes, args.overrides, save_dir) for seed in args.seeds]
     if args.workers > 1:
         with ProcessPoolExecutor(max_workers=args.workers) as pool:
             rows = list(pool.map(run, *zip(*jobs)))

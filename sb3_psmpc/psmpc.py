@@ -836,7 +836,7 @@ class PSMPC(BaseAlgorithm):
         labels = np.concatenate(self.policy.label_episodes(episodes))
         self._add_labels(states, labels)
         nll = self.refit_actor(fit_on)
-        self.logger.record("time/final_relabel_s", time.perf_counter() - began)
+        self._record_outside_learn("time/final_relabel_s", time.perf_counter() - began)
         return nll
 
     def refit_actor(self, fit_on: str = "kept") -> float:
@@ -857,9 +857,14 @@ class PSMPC(BaseAlgorithm):
         chunks = self.replay_buffer.label_chunks
         nll, n_states = self._fit_actor_on(chunks[-1:] if fit_on == "final" else chunks)
         self._actor_fits += 1
-        self.logger.record("train/actor_final_nll", nll)
-        self.logger.record("train/actor_final_states", n_states)
+        self._record_outside_learn("train/actor_final_nll", nll)
+        self._record_outside_learn("train/actor_final_states", n_states)
         return nll
+
+    def _record_outside_learn(self, key: str, value: float) -> None:
+        # These fits also run on a loaded model, which has no logger until learn() (or set_logger) gives it one.
+        if hasattr(self, "_logger"):
+            self.logger.record(key, value)
 
     def _states_to_label(self, rng: np.random.Generator) -> np.ndarray:
         n_states = self.label_states_per_iter

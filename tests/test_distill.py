@@ -528,6 +528,12 @@ def test_final_relabel_refits_the_actor_on_the_final_planners_labels_of_recent_s
     assert loaded.final_relabel_states == 300
     with pytest.raises(ValueError, match="load_replay_buffer"):  # the save holds no buffer: nothing to label
         loaded.relabel_with_final_planner(10)
+    # With its buffer back, a loaded model (which has no logger before learn) relabels and refits.
+    relabelled.save_replay_buffer(tmp_path / "buffer.pkl")
+    loaded.load_replay_buffer(tmp_path / "buffer.pkl")
+    n_chunks = len(loaded.replay_buffer.label_chunks)
+    assert np.isfinite(loaded.relabel_with_final_planner(100, fit_on="kept"))
+    assert len(loaded.replay_buffer.label_chunks) == n_chunks + 1 and len(loaded.replay_buffer.label_chunks[-1].states) <= 100
     for bad in (-1, True, 2.5):
         with pytest.raises(ValueError, match="final_relabel_states"):
             PSMPC("MlpPolicy", "Pendulum-v1", distill=True, final_relabel_states=bad)
