@@ -162,14 +162,16 @@ class PSMPC(BaseAlgorithm):
     :param final_relabel_states: when ``learn`` reaches its budget, label this many of the buffer's most recent
         states (whole episodes, newest first) with the final planner, walking each episode in time order with the
         plan warm-started from one state to the next as when acting (:meth:`relabel_with_final_planner`), and
-        refit the actor on those labels alone: Eq. 7 with the final planner as ``P``, where the run's own labels
-        came from the planners of earlier models. ``0`` (default) ends with Algorithm 2's last fit. Costs one plan
+        refit the actor on those labels (alone, or with the older ones: ``final_relabel_fit``): Eq. 7 with the final
+        planner as ``P``, where the run's own labels came from the planners of earlier models. ``0`` (default)
+        ends with Algorithm 2's last fit. Costs one plan
         per state: 3,000 InvertedPendulum-v5 states took 289-557 s on one thread beside two to four other runs
         (docs/benchmarks.md, "Distillation", fifteenth session)
     :param final_relabel_fit: what the actor is refitted on after the final relabelling: ``"final"`` (the final
         planner's labels alone) or ``"kept"`` (those plus every earlier label ``label_max_age`` keeps). On a
         goal-reaching task the final labels cover the goals of their few episodes only (3,000 states of the
-        7-DoF arm are its last 20 goals), while the whole data set holds every goal the run saw
+        7-DoF arm are its last 20 goals), while the whole data set holds every goal the run saw. On the arm,
+        ``"kept"`` scored above ``"final"`` on both seeds run (docs/benchmarks.md, "Distillation", twentieth session)
     :param plan_with_actor: every plan also scores the actor's own action sequence as one more candidate of each
         CEM iteration (TD-MPC2's policy prior), so the planner keeps what the actor does when the model rates it
         higher than anything the search found; needs ``distill=True``
