@@ -171,7 +171,7 @@ class PSMPC(BaseAlgorithm):
         planner's labels alone) or ``"kept"`` (those plus every earlier label ``label_max_age`` keeps). On a
         goal-reaching task the final labels cover the goals of their few episodes only (3,000 states of the
         7-DoF arm are its last 20 goals), while the whole data set holds every goal the run saw. On the arm,
-        ``"kept"`` scored above ``"final"`` on both seeds run (docs/benchmarks.md, "Distillation", twentieth session)
+        ``"kept"`` scored above ``"final"`` on each of 3 seeds (docs/benchmarks.md, "Distillation", twentieth session)
     :param plan_with_actor: every plan also scores the actor's own action sequence as one more candidate of each
         CEM iteration (TD-MPC2's policy prior), so the planner keeps what the actor does when the model rates it
         higher than anything the search found; needs ``distill=True``
