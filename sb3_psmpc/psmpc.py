@@ -21,6 +21,7 @@ from gymnasium import spaces
 from gymnasium.wrappers import FlattenObservation
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.preprocessing import is_image_space
 from stable_baselines3.common.save_util import load_from_pkl, load_from_zip_file, save_to_pkl
@@ -418,6 +419,10 @@ class PSMPC(BaseAlgorithm):
             )
 
     def _setup_model(self) -> None:
+        if not self._custom_logger:
+            # A logger that writes nothing, so that the fits a model offers outside learn() (refit_actor,
+            # relabel_with_final_planner on a loaded model) can record; _setup_learn replaces it with the real one.
+            self._logger = Logger(folder=None, output_formats=[])
         self._setup_lr_schedule()
         self.set_random_seed(self.seed)
         reward_fn, termination_fn, learn_reward = self._resolve_rewards()
@@ -838,7 +843,7 @@ class PSMPC(BaseAlgorithm):
         labels = np.concatenate(self.policy.label_episodes(episodes))
         self._add_labels(states, labels)
         nll = self.refit_actor(fit_on)
-        self._record_outside_learn("time/final_relabel_s", time.perf_counter() - began)
+        self.logger.record("time/final_relabel_s", time.perf_counter() - began)
         return nll
 
     def refit_actor(self, fit_on: str = "kept") -> float:
@@ -859,14 +864,9 @@ class PSMPC(BaseAlgorithm):
         chunks = self.replay_buffer.label_chunks
         nll, n_states = self._fit_actor_on(chunks[-1:] if fit_on == "final" else chunks)
         self._actor_fits += 1
-        self._record_outside_learn("train/actor_final_nll", nll)
-        self._record_outside_learn("train/actor_final_states", n_states)
+        self.logger.record("train/actor_final_nll", nll)
+        self.logger.record("train/actor_final_states", n_states)
         return nll
-
-    def _record_outside_learn(self, key: str, value: float) -> None:
-        # These fits also run on a loaded model, which has no logger until learn() (or set_logger) gives it one.
-        if hasattr(self, "_logger"):
-            self.logger.record(key, value)
 
     def _states_to_label(self, rng: np.random.Generator) -> np.ndarray:
         n_states = self.label_states_per_iter
