@@ -1,0 +1,108 @@
+"""Refit the actor of a saved PSMPC run in other ways, without retraining (issue #3's distillation target).
+
+Loads a model and its replay buffer (with D') as ``benchmarks/final_relabel.py --save`` writes them, scores the
+loaded actor and the planner, then has the final planner label the buffer's most recent ``--states`` states along
+their episodes (:meth:`~sb3_psmpc.PSMPC.relabel_with_final_planner`; the labelling is done once) and scores one
+actor per ``--refits`` entry, each refitted from the loaded actor and optimiser: ``final:E`` on the final labels
+alone, ``kept:E`` on them plus every label D' kept, both for E epochs. ``--states`` of the buffer's size relabels
+all of D with the final planner. Fractions are from the random policy's return on the same start states.
+
+    python benchmarks/refit_saved.py --model results/final_relabel/models/sb3_psmpc_Arm7DoFReach-v0_1 --seed 1 \
+        --states 15000 --refits final:100 kept:100 final:300 --out results/refit_saved/s1.csv
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import csv
+import json
+import os
+import sys
+import time
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from distill import fraction_from_random, random_return  # noqa: E402
+
+
+def parse_refit(text: str) -> tuple[str, int]:
+    fit_on, _, epochs = text.partition(":")
+    if fit_on not in ("final", "kept") or not epochs.isdigit():
+        raise argparse.ArgumentTypeError(f"a refit is final:EPOCHS or kept:EPOCHS, got {text!r}")
+    return fit_on, int(epochs)
+
+
+def run(model_stem: str, env_id: str, seed: int, states: int, refits: list[tuple[str, int]], n_eval: int) -> dict[str, Any]:
+    import torch as th
+    from stable_baselines3.common.env_util import make_vec_env
+
+    import sb3_psmpc.envs  # noqa: F401  (our own env ids)
+    from sb3_psmpc import PSMPC
+    from sb3_psmpc.compare import EVAL_SEED_OFFSET, seeded_evaluation
+
+    th.set_num_threads(int(os.environ.get("SB3_PSMPC_THREADS", "1")))
+    model = PSMPC.load(model_stem + ".zip", device="cpu")
+    model.load_replay_buffer(model_stem + "_buffer.pkl")
+    assert model.actor is not None
+    eval_env = make_vec_env(env_id, n_envs=1, seed=seed + EVAL_SEED_OFFSET)
+    base = random_return(env_id, n_eval, seed)
+    planner = float(np.mean(seeded_evaluation(model.policy, eval_env, seed, n_eval)))
+
+    def actor_return() -> float:
+        return float(np.mean(seeded_evaluation(model.actor, eval_env, seed, n_eval)))
+
+    row: dict[str, Any] = dict(env_id=env_id, seed=seed, states=states, planner=planner, random=base)
+    row["actor_loaded"] = actor_return()
+    # Every refit starts from the loaded actor, its optimiser, D' and the actor-fit clock (it ages D').
+    weights, optimizer = copy.deepcopy(model.actor.state_dict()), copy.deepcopy(model.actor.optimizer.state_dict())
+    chunks, fits, epochs = list(model.replay_buffer.label_chunks), model._actor_fits, model.actor_epochs
+
+    def restore() -> None:
+        model.actor.load_state_dict(weights)
+        model.actor.optimizer.load_state_dict(optimizer)
+        model._actor_fits = fits
+
+    began = time.perf_counter()
+    model.actor_epochs = refits[0][1]
+    model.relabel_with_final_planner(states, fit_on=refits[0][0])  # labels once, and runs the first refit
+    row["relabel_s"] = time.perf_counter() - began
+    final_labels = model.replay_buffer.label_chunks[-1]
+    row["final_states"] = len(final_labels.states)
+    for index, (fit_on, refit_epochs) in enumerate(refits):
+        if index > 0:
+            restore()
+            model.replay_buffer.label_chunks = chunks + [final_labels]
+            model.actor_epochs = refit_epochs
+            model.refit_actor(fit_on)
+        actor = actor_return()
+        row[f"actor_{fit_on}_{refit_epochs}"] = actor
+        row[f"fraction_{fit_on}_{refit_epochs}"] = fraction_from_random(actor, planner, base)
+    row["fraction_loaded"] = fraction_from_random(row["actor_loaded"], planner, base)
+    model.actor_epochs = epochs
+    print(json.dumps(row), flush=True)
+    return row
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--model", required=True, help="path stem of the saved model: STEM.zip and STEM_buffer.pkl")
+    parser.add_argument("--env", default="sb3_psmpc/Arm7DoFReach-v0")
+    parser.add_argument("--seed", type=int, required=True, help="the run's seed (picks the evaluation start states)")
+    parser.add_argument("--states", type=int, default=3000, help="most recent buffer states the final planner labels")
+    parser.add_argument("--refits", nargs="+", type=parse_refit, default=[("final", 100), ("kept", 100)])
+    parser.add_argument("--n-eval-episodes", type=int, default=10)
+    parser.add_argument("--out", default="results/refit_saved/results.csv")
+    args = parser.parse_args(argv)
+    row = run(args.model, args.env, args.seed, args.states, args.refits, args.n_eval_episodes)
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+    with open(args.out, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(row))
+        writer.writeheader()
+        writer.writerow(row)
+
+
+if __name__ == "__main__":
+    main()
