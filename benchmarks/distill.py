@@ -12,11 +12,13 @@ Writes ``results.csv``, ``latency.csv``, ``summary.md`` and ``planner_vs_actor.p
 from __future__ import annotations
 
 import argparse
+import copy
 import csv
 import json
 import os
 import sys
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -52,6 +54,23 @@ def random_return(env_id: str, episodes: int = 10, seed: int = 0) -> float:
 def fraction_from_random(actor: float, planner: float, random: float) -> float:
     """The actor's share of the planner's return, both measured from the random policy's (issue #3's target)."""
     return (actor - random) / (planner - random) if planner != random else float("nan")
+
+
+def refit_again(model: Any) -> Callable[[Any, str], None]:
+    """Snapshot, before a relabelling, of what every refit of that relabelling must start from: the actor, its
+    optimiser, D' and the actor-fit clock (the clock ages D' under ``label_max_age``). The returned function puts
+    them back, adds the given final labels to D' and refits the actor (``fit_on`` as in ``PSMPC.refit_actor``)."""
+    weights, optimizer = copy.deepcopy(model.actor.state_dict()), copy.deepcopy(model.actor.optimizer.state_dict())
+    chunks, fits = list(model.replay_buffer.label_chunks), model._actor_fits
+
+    def refit(final_labels: Any, fit_on: str) -> None:
+        model.actor.load_state_dict(weights)
+        model.actor.optimizer.load_state_dict(optimizer)
+        model._actor_fits = fits
+        model.replay_buffer.label_chunks = chunks + [final_labels]
+        model.refit_actor(fit_on)
+
+    return refit
 
 
 def latency(model_path: str, env_id: str, n_actor: int = 1000, n_planner: int = 20) -> tuple[float, float]:

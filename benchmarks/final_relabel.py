@@ -15,7 +15,6 @@ two refits of one labelling. Fractions are from the random policy's return on th
 from __future__ import annotations
 
 import argparse
-import copy
 import csv
 import json
 import os
@@ -27,7 +26,7 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from distill import BUDGETS, fraction_from_random, random_return  # noqa: E402
+from distill import BUDGETS, fraction_from_random, random_return, refit_again  # noqa: E402
 
 
 def run(
@@ -55,19 +54,12 @@ def run(
         model.save_replay_buffer(stem + "_buffer.pkl")
     planner = float(np.mean(seeded_evaluation(model.policy, eval_env, seed, n_eval)))
     actor_before = float(np.mean(seeded_evaluation(model.actor, eval_env, seed, n_eval)))
-    # What the "kept" refit must start from: the actor, its optimiser, D' and the actor-fit clock before the first
-    # refit (the clock ages D' under label_max_age).
-    actor_weights, actor_optimizer = copy.deepcopy(model.actor.state_dict()), copy.deepcopy(model.actor.optimizer.state_dict())
-    chunks_before, fits_before = list(model.replay_buffer.label_chunks), model._actor_fits
+    refit = refit_again(model)  # the "kept" refit starts from the actor as it is before the first refit
     began = time.perf_counter()
     model.relabel_with_final_planner(states, fit_on="final")
     relabel_s = time.perf_counter() - began
     actor_after = float(np.mean(seeded_evaluation(model.actor, eval_env, seed, n_eval)))
-    model.actor.load_state_dict(actor_weights)
-    model.actor.optimizer.load_state_dict(actor_optimizer)
-    model.replay_buffer.label_chunks = chunks_before + [model.replay_buffer.label_chunks[-1]]
-    model._actor_fits = fits_before
-    model.refit_actor("kept")
+    refit(model.replay_buffer.label_chunks[-1], "kept")
     actor_after_kept = float(np.mean(seeded_evaluation(model.actor, eval_env, seed, n_eval)))
     base = random_return(env_id, n_eval, seed)
     row = dict(

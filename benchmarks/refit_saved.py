@@ -14,7 +14,6 @@ all of D with the final planner. Fractions are from the random policy's return o
 from __future__ import annotations
 
 import argparse
-import copy
 import csv
 import json
 import os
@@ -25,7 +24,7 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from distill import fraction_from_random, random_return  # noqa: E402
+from distill import fraction_from_random, random_return, refit_again  # noqa: E402
 
 
 def parse_refit(text: str) -> tuple[str, int]:
@@ -56,15 +55,8 @@ def run(model_stem: str, env_id: str, seed: int, states: int, refits: list[tuple
 
     row: dict[str, Any] = dict(env_id=env_id, seed=seed, states=states, planner=planner, random=base)
     row["actor_loaded"] = actor_return()
-    # Every refit starts from the loaded actor, its optimiser, D' and the actor-fit clock (it ages D').
-    weights, optimizer = copy.deepcopy(model.actor.state_dict()), copy.deepcopy(model.actor.optimizer.state_dict())
-    chunks, fits, epochs = list(model.replay_buffer.label_chunks), model._actor_fits, model.actor_epochs
-
-    def restore() -> None:
-        model.actor.load_state_dict(weights)
-        model.actor.optimizer.load_state_dict(optimizer)
-        model._actor_fits = fits
-
+    epochs = model.actor_epochs
+    refit = refit_again(model)  # every refit starts from the loaded actor, its optimiser and D'
     began = time.perf_counter()
     model.actor_epochs = refits[0][1]
     model.relabel_with_final_planner(states, fit_on=refits[0][0])  # labels once, and runs the first refit
@@ -73,10 +65,8 @@ def run(model_stem: str, env_id: str, seed: int, states: int, refits: list[tuple
     row["final_states"] = len(final_labels.states)
     for index, (fit_on, refit_epochs) in enumerate(refits):
         if index > 0:
-            restore()
-            model.replay_buffer.label_chunks = chunks + [final_labels]
             model.actor_epochs = refit_epochs
-            model.refit_actor(fit_on)
+            refit(final_labels, fit_on)
         actor = actor_return()
         row[f"actor_{fit_on}_{refit_epochs}"] = actor
         row[f"fraction_{fit_on}_{refit_epochs}"] = fraction_from_random(actor, planner, base)
