@@ -566,3 +566,41 @@ def test_final_relabel_fit_kept_refits_on_the_final_labels_and_every_label_kept(
         model.refit_actor("everything")
     with pytest.raises(ValueError, match="holds none"):
         PSMPC("MlpPolicy", "Pendulum-v1", distill=True, **tiny_kwargs).refit_actor()
+
+
+def test_the_benchmarks_refit_again_starts_each_refit_from_the_actor_before_the_relabelling(tiny_kwargs, monkeypatch) -> None:
+    # refit_saved.py and final_relabel.py compare refits of one relabelling; each must start where the first did.
+    import pathlib
+    import sys
+
+    monkeypatch.syspath_prepend(str(pathlib.Path(__file__).parent.parent / "benchmarks"))
+    import distill
+
+    kwargs = dict(distill=True, relabel="executed+member", label_states_per_iter=4, actor_epochs=3, **tiny_kwargs)
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=6, **kwargs)
+    model.learn(450)
+    weights_before = {k: v.clone() for k, v in model.actor.state_dict().items()}
+    chunks_before, fits_before = list(model.replay_buffer.label_chunks), model._actor_fits
+    refit = distill.refit_again(model)
+    model.relabel_with_final_planner(200, fit_on="final")
+    final_labels = model.replay_buffer.label_chunks[-1]
+    assert any(not th.equal(weights_before[k], v) for k, v in model.actor.state_dict().items())
+    model.replay_buffer.label_chunks.append(final_labels)  # what a second refit must not see
+    model._actor_fits += 5
+
+    seen: list[tuple[dict[str, th.Tensor], int]] = []
+    original_fit = ActorPolicy.fit
+
+    def recording_fit(self, states, labels, *args, **fit_kwargs):  # type: ignore[no-untyped-def]
+        seen.append(({k: v.clone() for k, v in self.state_dict().items()}, len(states)))
+        return original_fit(self, states, labels, *args, **fit_kwargs)
+
+    monkeypatch.setattr(ActorPolicy, "fit", recording_fit)
+    refit(final_labels, "kept")
+    start_weights, n_states = seen[-1]
+    for key, value in weights_before.items():
+        assert th.equal(start_weights[key], value), key
+    assert model.replay_buffer.label_chunks == chunks_before + [final_labels]
+    assert n_states == sum(len(c.states) for c in chunks_before) + len(final_labels.states)
+    assert model._actor_fits == fits_before + 1
+    sys.modules.pop("distill", None)
