@@ -88,7 +88,7 @@ def check_model(env_id: str, path: str, seed: int, n_states: int, max_steps: int
     states = collect_states(model, env_id, seed, n_states, max_steps)
     act_range = (base.action_high - base.action_low).clamp_min(1e-8)
     d_low, d_seed = [], []
-    records = {"ensemble": [], "member": []}
+    records: dict[str, list] = {"ensemble": [], "member": []}
     for obs_np, mean_np in states:
         obs, mean = th.as_tensor(obs_np), th.as_tensor(mean_np)
         for mode, members in (("ensemble", None), ("member", th.tensor([0]))):

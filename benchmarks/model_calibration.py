@@ -21,7 +21,9 @@ from sb3_psmpc.dynamics import ProbabilisticEnsemble
 
 
 def collect(env: gym.Env, n: int, seed: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    obs_list, act_list, next_list = [], [], []
+    obs_list: list[np.ndarray] = []
+    act_list: list[np.ndarray] = []
+    next_list: list[np.ndarray] = []
     obs, _ = env.reset(seed=seed)
     while len(obs_list) < n:
         balance = 3.0 * (2.0 * obs[1] + 0.5 * obs[3] + 0.3 * obs[0])

@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from typing import Any
 
 import gymnasium as gym
 import mujoco
@@ -42,7 +43,10 @@ class SimulatorPlanner:
         reward: str | None = None,
         optimizer_kwargs: dict[str, float] | None = None,
     ):
-        self.env = env.unwrapped
+        if not isinstance(env.action_space, gym.spaces.Box):
+            raise ValueError(f"the oracle planner needs a Box action space, got {env.action_space}")
+        mujoco_env: Any = env.unwrapped  # a MuJoCo env: model, data, frame_skip, _get_obs
+        self.env = mujoco_env
         spec = get_reward_spec(env.spec.id if env.spec is not None else None)
         if spec is None:
             raise ValueError(f"no reward function for {env.spec}")

@@ -34,6 +34,7 @@ def export_onnx(actor: ActorPolicy, path: str) -> float:
     from onnx.reference import ReferenceEvaluator
 
     module = DeterministicActor(actor).eval()
+    assert actor.observation_space.shape is not None  # a Box: ActorPolicy takes no other space
     obs_dim = actor.observation_space.shape[0]
     example = th.zeros(1, obs_dim)
     batch = th.export.Dim("batch", min=1)

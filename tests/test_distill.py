@@ -579,6 +579,7 @@ def test_the_benchmarks_refit_again_starts_each_refit_from_the_actor_before_the_
     kwargs = dict(distill=True, relabel="executed+member", label_states_per_iter=4, actor_epochs=3, **tiny_kwargs)
     model = PSMPC("MlpPolicy", "Pendulum-v1", seed=6, **kwargs)
     model.learn(450)
+    assert model.actor is not None
     weights_before = {k: v.clone() for k, v in model.actor.state_dict().items()}
     chunks_before, fits_before = list(model.replay_buffer.label_chunks), model._actor_fits
     refit = distill.refit_again(model)
