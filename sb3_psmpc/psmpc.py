@@ -25,7 +25,7 @@ from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.preprocessing import is_image_space
 from stable_baselines3.common.save_util import load_from_pkl, load_from_zip_file, save_to_pkl
-from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import safe_mean
 from stable_baselines3.common.vec_env import VecEnv
 
@@ -102,7 +102,7 @@ class PSMPC(BaseAlgorithm):
         episodes when ``distill=True``
     :param model_epochs: maximum epochs of one refit (early stopping on the holdout set may stop sooner)
     :param batch_size: minibatch size of model training
-    :param learning_rate: Adam learning rate of the model
+    :param learning_rate: Adam learning rate of the model, or a schedule of the remaining progress (read at each refit)
     :param weight_decay: L2 weight decay of the model
     :param holdout_ratio: fraction of transitions held out for validation and early stopping
     :param patience: epochs without holdout improvement before a refit stops
@@ -210,7 +210,7 @@ class PSMPC(BaseAlgorithm):
         train_freq: int = 1,
         model_epochs: int = 50,
         batch_size: int = 256,
-        learning_rate: float = 1e-3,
+        learning_rate: float | Schedule = 1e-3,
         weight_decay: float = 5e-5,
         holdout_ratio: float = 0.1,
         patience: int = 5,

@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import json
 import zipfile
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -110,7 +111,7 @@ def test_terminal_cost_of_an_unknown_name_or_the_wrong_size() -> None:
     with pytest.raises(ValueError, match=r"state_cost of 3 weights >= 0"):
         PSMPC("MlpPolicy", "Pendulum-v1", terminal_cost="inverted_pendulum_lqr")
     with pytest.raises(ValueError, match="terminal_cost must be None, a name"):
-        PSMPC("MlpPolicy", "Pendulum-v1", terminal_cost=3)
+        PSMPC("MlpPolicy", "Pendulum-v1", terminal_cost=3)  # type: ignore[arg-type]  # wrong on purpose
 
 
 def test_bad_option_values() -> None:
@@ -158,7 +159,7 @@ def test_wrong_observation_shape_in_predict(tiny_kwargs) -> None:
 
 def test_train_freq_and_learning_starts_are_checked() -> None:
     with pytest.raises(ValueError, match="train_freq"):
-        PSMPC("MlpPolicy", "Pendulum-v1", train_freq=(1, "episode"))
+        PSMPC("MlpPolicy", "Pendulum-v1", train_freq=(1, "episode"))  # type: ignore[arg-type]  # SAC's form, refused
     with pytest.raises(ValueError, match="learning_starts"):
         PSMPC("MlpPolicy", "Pendulum-v1", learning_starts=-1)
 
@@ -178,7 +179,7 @@ def test_truncated_save_file(saved_model) -> None:
 def test_a_wrong_env_is_not_called_a_corrupt_file(saved_model) -> None:
     # The file is fine: the error must name the env, not blame the file.
     with pytest.raises(ValueError) as excinfo:
-        PSMPC.load(saved_model, env=object())
+        PSMPC.load(saved_model, env=object())  # type: ignore[arg-type]  # wrong on purpose
     assert "corrupt" not in str(excinfo.value)
     with pytest.raises(ValueError, match="[Ss]pace"):
         PSMPC.load(saved_model, env="MountainCarContinuous-v0")
@@ -226,7 +227,8 @@ def test_load_from_an_env_id_and_from_a_file_object(saved_model) -> None:
     obs = np.array([0.3, -0.9, 0.5], dtype=np.float32)
     expected, _ = reference.predict(obs, deterministic=True)
     by_id = PSMPC.load(saved_model, env="Pendulum-v1")
-    assert by_id.get_env() is not None and by_id.get_env().num_envs == 1
+    by_id_env = by_id.get_env()
+    assert by_id_env is not None and by_id_env.num_envs == 1
     with open(saved_model, "rb") as f:
         from_file = PSMPC.load(io.BytesIO(f.read()))
     for model in (by_id, from_file):
@@ -266,7 +268,8 @@ def test_multidimensional_action_box_is_refused_at_construction() -> None:
 @pytest.mark.parametrize("name", ["horizon", "cem_iterations", "population_size", "num_particles", "ensemble_size"])
 def test_planner_sizes_below_one_are_refused(name: str) -> None:
     with pytest.raises(ValueError, match=f"{name} must be an int >= 1, got 0"):
-        PSMPC("MlpPolicy", "Pendulum-v1", **{name: 0})
+        too_small: dict[str, Any] = {name: 0}
+        PSMPC("MlpPolicy", "Pendulum-v1", **too_small)
 
 
 def test_a_model_of_another_algorithm_is_named_not_called_corrupt(tmp_path) -> None:
@@ -307,7 +310,8 @@ def test_the_reward_choice_is_saved_so_a_load_fits_the_weights(tiny_kwargs, tmp_
     from sb3_psmpc.rewards import REWARD_SPECS
 
     env_id = "PointForLoadTest-v0"
-    gym.register(env_id, entry_point=PointEnv, max_episode_steps=40)
+    # A class is a valid entry point; gymnasium's EnvCreator protocol types it as a `(**kwargs) -> Env` callable.
+    gym.register(env_id, entry_point=PointEnv, max_episode_steps=40)  # type: ignore[arg-type]
     try:
         # Trained with a registered reward; loaded where it is not registered: a clear error, not a size mismatch.
         register_reward(env_id, point_reward)

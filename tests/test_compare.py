@@ -194,6 +194,7 @@ def test_the_oracle_planner_simulates_what_the_env_observes_from_the_harness_sta
     obs, _ = env.reset(seed=0)
     planner = oracle_planner.SimulatorPlanner(env, "cem", 8, 2, 1, 5)
     planner.obs_now = th.as_tensor(obs, dtype=th.float32).reshape(1, -1)
+    assert env.action_space.shape is not None
     actions = th.rand(1, 1, 5, env.action_space.shape[0], generator=th.Generator().manual_seed(0)) * 4 - 2
     predicted_obs, predicted_next = planner.rollout_observations(actions)
     for t in range(5):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -157,7 +159,7 @@ def test_label_modes(distilled) -> None:
 
 
 def test_executed_plus_member_labels_both_sources(tiny_kwargs) -> None:
-    distill_kwargs = dict(distill=True, relabel="executed+member", label_states_per_iter=4, actor_epochs=2)
+    distill_kwargs: dict[str, Any] = dict(distill=True, relabel="executed+member", label_states_per_iter=4, actor_epochs=2)
     model = PSMPC("MlpPolicy", "Pendulum-v1", seed=4, **distill_kwargs, **tiny_kwargs)
     model.learn(650)  # 50 random steps, then MPC / actor episodes of 200 steps
     sizes = [len(c.states) for c in model.replay_buffer.label_chunks]
@@ -175,7 +177,7 @@ def test_executed_plus_member_labels_both_sources(tiny_kwargs) -> None:
 
 def test_label_max_age_keeps_only_recent_labels(tiny_kwargs) -> None:
     """label_max_age=1: the actor is fitted on labels made since its last fit, never on older planners' labels."""
-    distill_kwargs = dict(distill=True, relabel="executed+member", label_states_per_iter=4, actor_epochs=2)
+    distill_kwargs: dict[str, Any] = dict(distill=True, relabel="executed+member", label_states_per_iter=4, actor_epochs=2)
     model = PSMPC("MlpPolicy", "Pendulum-v1", seed=4, label_max_age=1, **distill_kwargs, **tiny_kwargs)
     model.learn(1050)  # 50 random steps, then MPC / actor episode pairs: several actor fits
     assert model._actor_fits >= 3
@@ -190,7 +192,7 @@ def test_label_max_age_keeps_only_recent_labels(tiny_kwargs) -> None:
 
 def test_label_from_actor_labels_the_states_the_actor_visited(tiny_kwargs) -> None:
     """label_from="actor" (DAgger): relabelled states are states of the actor's episodes; "buffer" draws from all of D'."""
-    distill_kwargs = dict(distill=True, relabel="executed+member", label_states_per_iter=4, actor_epochs=2)
+    distill_kwargs: dict[str, Any] = dict(distill=True, relabel="executed+member", label_states_per_iter=4, actor_epochs=2)
 
     def relabelled_and_actor_states(label_from: str) -> tuple[list[tuple], set[tuple]]:
         model = PSMPC("MlpPolicy", "Pendulum-v1", seed=4, label_from=label_from, **distill_kwargs, **tiny_kwargs)
@@ -304,6 +306,7 @@ def test_onnx_export_matches_torch(distilled, tmp_path) -> None:
 
     path = pathlib.Path(__file__).parent.parent / "examples" / "export_actor_onnx.py"
     spec = importlib.util.spec_from_file_location("export_actor_onnx", path)
+    assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     assert module.export_onnx(distilled.actor, str(tmp_path / "actor.onnx")) < 1e-5
@@ -518,6 +521,7 @@ def test_final_relabel_refits_the_actor_on_the_final_planners_labels_of_recent_s
 
     def nll(model: PSMPC) -> float:
         obs, act = th.as_tensor(final.states), th.as_tensor(final.labels)
+        assert model.actor is not None
         with th.no_grad():
             return float(-model.actor.log_prob(obs, act).mean())
 
@@ -534,9 +538,9 @@ def test_final_relabel_refits_the_actor_on_the_final_planners_labels_of_recent_s
     n_chunks = len(loaded.replay_buffer.label_chunks)
     assert np.isfinite(loaded.relabel_with_final_planner(100, fit_on="kept"))
     assert len(loaded.replay_buffer.label_chunks) == n_chunks + 1 and len(loaded.replay_buffer.label_chunks[-1].states) <= 100
-    for bad in (-1, True, 2.5):
+    for bad in (-1, True, 2.5):  # wrong on purpose, types included
         with pytest.raises(ValueError, match="final_relabel_states"):
-            PSMPC("MlpPolicy", "Pendulum-v1", distill=True, final_relabel_states=bad)
+            PSMPC("MlpPolicy", "Pendulum-v1", distill=True, final_relabel_states=bad)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="distill=True"):
         PSMPC("MlpPolicy", "Pendulum-v1", final_relabel_states=10)
 

@@ -52,6 +52,7 @@ def test_psmpc_on_fetch_reach(tiny_kwargs) -> None:
 def test_desired_goal_is_frozen_in_planning(tiny_kwargs) -> None:
     model = PSMPC("MlpPolicy", ENV_ID, seed=0, **tiny_kwargs)
     layout = model._goal_layout
+    assert layout is not None
     goal = layout["desired_goal"]
     assert model.policy.evaluator.frozen_dims == list(range(goal.start, goal.stop))
 
@@ -71,6 +72,7 @@ def test_load_with_a_goal_env_flattens_it_as_the_constructor_does(tiny_kwargs, t
 
 def _planner_reward(model: PSMPC) -> np.ndarray:
     gen = th.Generator().manual_seed(0)
+    assert model.observation_space.shape is not None and model.policy.reward_fn is not None
     obs = 0.1 * th.randn(4, model.observation_space.shape[0], generator=gen)
     return model.policy.reward_fn(obs, th.zeros(4, 4), obs).numpy()
 

@@ -17,6 +17,7 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.logger import KVWriter, Logger
 
 from sb3_psmpc import MPC, PSMPC, load_hyperparams
+from sb3_psmpc.planning import ICEMOptimizer
 
 
 class CaptureLog(KVWriter):
@@ -121,8 +122,10 @@ def test_fit_filter_fits_only_the_transitions_it_keeps_and_survives_save_load(ti
 def test_terminal_cost_is_re_solved_after_every_refit_and_survives_save_load(tiny_kwargs, tmp_path) -> None:
     capture = CaptureLog()
     model = PSMPC("MlpPolicy", "InvertedPendulum-v5", seed=0, terminal_cost="inverted_pendulum_lqr", **tiny_kwargs)
+    # Not `... is cost`: mypy would narrow cost to None (it sees no overlap of LQRTerminalCost and StateCostFn).
+    assert model.policy.evaluator.terminal_cost is model.policy.terminal_cost
     cost = model.policy.terminal_cost
-    assert model.policy.evaluator.terminal_cost is cost
+    assert cost is not None
     untrained = cost.cost_matrix.clone()  # the state cost itself until a fit
     model.set_logger(Logger(folder=None, output_formats=[capture]))
     model.learn(300)
@@ -136,8 +139,12 @@ def test_terminal_cost_is_re_solved_after_every_refit_and_survives_save_load(tin
     model.save(tmp_path / "lqr")
     loaded = PSMPC.load(tmp_path / "lqr")
     assert loaded.terminal_cost == "inverted_pendulum_lqr"
-    assert th.equal(loaded.policy.terminal_cost.cost_matrix, solved) and bool(loaded.policy.terminal_cost.solved)
+    loaded_cost = loaded.policy.terminal_cost
+    assert loaded_cost is not None
+    assert th.equal(loaded_cost.cost_matrix, solved) and bool(loaded_cost.solved)
+    assert model.env is not None
     obs = model.env.reset()
+    assert isinstance(obs, np.ndarray)
     assert np.array_equal(model.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0])
     # It holds no trained weights, so load can drop a file's terminal cost, or add one to a file saved without.
     without = PSMPC.load(tmp_path / "lqr", terminal_cost=None)
@@ -145,8 +152,10 @@ def test_terminal_cost_is_re_solved_after_every_refit_and_survives_save_load(tin
     without.predict(obs, deterministic=True)
     without.save(tmp_path / "none")
     added = PSMPC.load(tmp_path / "none", terminal_cost="inverted_pendulum_lqr")
-    th.testing.assert_close(added.policy.terminal_cost.cost_matrix, solved)  # solved on the loaded ensemble
-    assert bool(added.policy.terminal_cost.solved)
+    added_cost = added.policy.terminal_cost
+    assert added_cost is not None
+    th.testing.assert_close(added_cost.cost_matrix, solved)  # solved on the loaded ensemble
+    assert bool(added_cost.solved)
     assert np.array_equal(added.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
 
 
@@ -195,6 +204,7 @@ def test_psmpc_learns_the_point_task(tiny_kwargs) -> None:
     env = PointEnv()
     env.reset(seed=5)
     planned, _ = evaluate_policy(model, env, n_eval_episodes=3, deterministic=True)
+    assert isinstance(planned, float)  # the mean return (a list only with return_episode_rewards=True)
     rng = np.random.default_rng(0)
 
     def baseline(act) -> float:
@@ -243,12 +253,14 @@ def test_predict_state_warm_start_and_determinism(tiny_kwargs) -> None:
     a2, _ = model.predict(obs, deterministic=True)
     np.testing.assert_array_equal(a1, a2)  # no state: a pure function of weights and observation
     assert a1.shape == (1,)
+    assert s1 is not None
     plan, members, _ = s1
     assert plan.shape == (1, tiny_kwargs["horizon"], 1) and members.tolist() == [-1]
     a3, s3 = model.predict(obs, state=s1, episode_start=np.array([False]), deterministic=True)
     a4, _ = model.predict(obs, state=s1, episode_start=np.array([True]), deterministic=True)
     np.testing.assert_array_equal(a4, a1)  # episode start resets the warm start
     batch, state = model.predict(np.stack([obs, obs]), deterministic=True)
+    assert state is not None
     assert batch.shape == (2, 1) and state[0].shape[0] == 2
     # Each row of a deterministic batch is planned as if alone: its action depends on its own observation only.
     other = np.array([0.0, 1.0, -2.0], dtype=np.float32)
@@ -278,6 +290,7 @@ def test_without_warm_start_every_plan_starts_afresh_and_the_option_survives_sav
     fresh_mean, _, fresh_elites = model.policy.initial_state(1)
     for policy_model in (model, loaded):
         first, state = policy_model.predict(obs, deterministic=True)
+        assert state is not None
         np.testing.assert_array_equal(state[0], fresh_mean)
         np.testing.assert_array_equal(state[2], fresh_elites)
         # A chained call plans from the fresh start, so it repeats the stateless action.
@@ -292,6 +305,7 @@ def test_without_warm_start_every_plan_starts_afresh_and_the_option_survives_sav
     # With the warm start (the default) the same weights' chained call plans from the shifted plan instead.
     warm = PSMPC.load(path, custom_objects={"policy_kwargs": {**model.policy_kwargs, "warm_start": True}})
     first, state = warm.predict(obs, deterministic=True)
+    assert state is not None
     assert not np.array_equal(state[0], fresh_mean)
     second, _ = warm.predict(obs, state=state, episode_start=np.array([False]), deterministic=True)
     assert not np.array_equal(second, first)
@@ -347,7 +361,7 @@ def test_wrapped_env_reward_mismatch_warns(tiny_kwargs) -> None:
 
     from gymnasium.wrappers import TransformReward
 
-    scaled = TransformReward(gym.make("Pendulum-v1"), lambda r: 0.1 * r)
+    scaled = TransformReward(gym.make("Pendulum-v1"), lambda r: 0.1 * float(r))
     with pytest.warns(UserWarning, match="does not reproduce the rewards"):
         PSMPC("MlpPolicy", scaled, seed=0, **tiny_kwargs).learn(60)
     with warnings.catch_warnings():
@@ -386,6 +400,7 @@ def test_save_load_roundtrip_identical_actions_and_continue(tiny_kwargs, tmp_pat
     model = PSMPC("MlpPolicy", env, seed=0, **tiny_kwargs)
     model.learn(250)
     obs = env.reset()
+    assert isinstance(obs, np.ndarray)
     actions, _ = model.predict(obs, deterministic=True)
     path = tmp_path / "psmpc.zip"
     model.save(path)
@@ -415,12 +430,16 @@ def test_planner_options_of_policy_kwargs_survive_save_load(tiny_kwargs, tmp_pat
     loaded = PSMPC.load(path)
     for policy in (model.policy, loaded.policy):
         assert policy.evaluator.risk_aversion == 0.5
-        assert policy.planner.optimizer.act_on == "elite-mean" and policy.planner.optimizer.beta == 1.0
+        optimizer = policy.planner.optimizer
+        assert isinstance(optimizer, ICEMOptimizer)
+        assert optimizer.act_on == "elite-mean" and optimizer.beta == 1.0
     obs = np.array([[0.3, -0.9, 0.4]], dtype=np.float32)
     np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
     without_risk = {k: v for k, v in model.policy_kwargs.items() if k != "risk_aversion"}
     plain = PSMPC.load(path, custom_objects={"policy_kwargs": without_risk})
-    assert plain.policy.evaluator.risk_aversion == 0.0 and plain.policy.planner.optimizer.act_on == "elite-mean"
+    plain_optimizer = plain.policy.planner.optimizer
+    assert isinstance(plain_optimizer, ICEMOptimizer)
+    assert plain.policy.evaluator.risk_aversion == 0.0 and plain_optimizer.act_on == "elite-mean"
     # Only risk_aversion differs, and the plan with it differs: the option acts, the load does not undo it.
     assert not np.array_equal(plain.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
 
@@ -430,6 +449,7 @@ def test_n_envs_batched_learning(tiny_kwargs) -> None:
     model = PSMPC("MlpPolicy", env, seed=0, **tiny_kwargs)
     model.learn(120)
     assert model.replay_buffer.num_transitions() == 120
+    assert model._plan_state is not None
     members = model._plan_state[1]
     assert members.shape == (2,) and (members >= 0).all()
 
@@ -444,6 +464,7 @@ def test_learn_with_every_optimizer_and_distillation(tiny_kwargs, optimizer: str
     )
     model.learn(500)
     assert model.replay_buffer.num_transitions() == 500
+    assert model._plan_state is not None
     kept = model._plan_state[2]
     assert kept.shape[1] == (model.policy.planner.optimizer.kept_count if optimizer == "icem" else 0)
 
@@ -538,6 +559,7 @@ def test_under_vecnormalize_predict_and_eval_callback_plan_on_raw_observations(t
     assert max(float(np.abs(s[:, :2]).max()) for s in seen) <= 1.0 + 1e-5
     raw = np.array([[0.6, -0.8, 1.5]], dtype=np.float32)
     normalised = env.normalize_obs(raw)
+    assert isinstance(normalised, np.ndarray)
     assert np.abs(normalised[:, :2]).max() > 1.0 + 1e-3  # the check above could fail
     from_env, _ = model.predict(normalised, deterministic=True)
     from_raw, _ = model.policy.predict(raw, deterministic=True)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -10,7 +12,7 @@ import torch as th
 from sb3_psmpc.rewards import REWARD_SPECS, get_reward_spec
 
 #: The smallest planner: these tests only look at which functions a model was built with.
-ONE_MEMBER = dict(ensemble_size=1, num_particles=1, population_size=8, num_elites=2)
+ONE_MEMBER: dict[str, Any] = dict(ensemble_size=1, num_particles=1, population_size=8, num_elites=2)
 
 # Max and mean |ours - env| per step allowed. Exact ones differ only by float32 rounding of the observation.
 # The locomotion envs reward the x displacement over a frame of 4-5 substeps, and x is not observed: ours uses
@@ -125,7 +127,7 @@ def test_inverted_pendulum_fit_filter_drops_the_rail_impacts_and_keeps_the_free_
     from sb3_psmpc.rewards import FIT_FILTERS, inverted_pendulum_off_rail
 
     assert FIT_FILTERS["inverted_pendulum_off_rail"] is inverted_pendulum_off_rail
-    env = gym.make("InvertedPendulum-v5").unwrapped
+    env: Any = gym.make("InvertedPendulum-v5").unwrapped  # a MujocoEnv: set_state, state_vector
     env.reset(seed=0)
     rng = np.random.default_rng(0)
 

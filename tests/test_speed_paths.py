@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
 import torch as th
@@ -67,7 +68,7 @@ def test_psmpc_plans_in_auto_dtype_unless_told_otherwise(tmp_path: Path) -> None
 
     from sb3_psmpc import PSMPC
 
-    small = {"horizon": 3, "population_size": 8, "num_elites": 2, "cem_iterations": 1, "num_particles": 5}
+    small: dict[str, Any] = {"horizon": 3, "population_size": 8, "num_elites": 2, "cem_iterations": 1, "num_particles": 5}
     default = PSMPC("MlpPolicy", gym.make("Pendulum-v1"), **small)
     assert default.planning_dtype == "auto"
     assert default.policy.evaluator.prepare_weights(None, th.device("cpu")).dtype == auto_planning_dtype(th.device("cpu"))
@@ -89,7 +90,7 @@ def test_forced_bf16_on_a_cpu_without_native_bf16_warns(native: bool, monkeypatc
     from sb3_psmpc import PSMPC, psmpc
 
     monkeypatch.setattr(psmpc, "cpu_has_native_bf16", lambda: native)
-    small = {"horizon": 3, "population_size": 8, "num_elites": 2, "cem_iterations": 1, "num_particles": 5}
+    small: dict[str, Any] = {"horizon": 3, "population_size": 8, "num_elites": 2, "cem_iterations": 1, "num_particles": 5}
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         PSMPC("MlpPolicy", gym.make("Pendulum-v1"), planning_dtype="bfloat16", **small)
