@@ -7,8 +7,15 @@ actor per ``--refits`` entry, each refitted from the loaded actor and optimiser:
 alone, ``kept:E`` on them plus every label D' kept, both for E epochs. ``--states`` of the buffer's size relabels
 all of D with the final planner. Fractions are from the random policy's return on the same start states.
 
+The labelling is the slow part (about an hour for the arm's 15,000 states at one thread): ``--save-labels PATH``
+writes the final labels to an ``.npz`` (``states``, ``labels``), and ``--labels PATH`` refits from such a file
+instead of labelling again (every ``--refits`` entry then starts from the loaded actor; ``--states`` is unused).
+Such a refit draws its minibatches afresh, so it repeats a refit of the labelling run in distribution, not bit for
+bit; an entry given twice is fitted twice (its second columns end in ``_r2``), which measures that spread.
+
     python benchmarks/refit_saved.py --model results/final_relabel/models/sb3_psmpc_Arm7DoFReach-v0_1 --seed 1 \
-        --states 15000 --refits final:100 kept:100 final:300 --out results/refit_saved/s1.csv
+        --states 15000 --refits final:100 kept:100 final:300 --out results/refit_saved/s1.csv \
+        --save-labels results/refit_saved/s1.npz
 """
 
 from __future__ import annotations
@@ -34,12 +41,37 @@ def parse_refit(text: str) -> tuple[str, int]:
     return fit_on, int(epochs)
 
 
-def run(model_stem: str, env_id: str, seed: int, states: int, refits: list[tuple[str, int]], n_eval: int) -> dict[str, Any]:
+def read_labels(path: str, actor: Any) -> tuple[np.ndarray, np.ndarray]:
+    """States and labels that ``--save-labels`` wrote, checked against the actor's spaces."""
+    with np.load(path) as saved:
+        if "states" not in saved or "labels" not in saved:
+            raise ValueError(f"{path} holds {sorted(saved.files)}, not the 'states' and 'labels' that --save-labels writes")
+        states, labels = saved["states"].astype(np.float32), saved["labels"].astype(np.float32)
+    obs_dim, act_dim = actor.observation_space.shape[0], actor.action_space.shape[0]
+    if states.ndim != 2 or labels.ndim != 2 or states.shape != (len(labels), obs_dim) or labels.shape[1] != act_dim:
+        raise ValueError(
+            f"{path}: states {states.shape} and labels {labels.shape} do not fit the model's actor "
+            f"(observations of {obs_dim}, actions of {act_dim}, one label per state)"
+        )
+    return states, labels
+
+
+def run(
+    model_stem: str,
+    env_id: str,
+    seed: int,
+    states: int,
+    refits: list[tuple[str, int]],
+    n_eval: int,
+    labels_path: str | None = None,
+    save_labels: str | None = None,
+) -> dict[str, Any]:
     import torch as th
     from stable_baselines3.common.env_util import make_vec_env
 
     import sb3_psmpc.envs  # noqa: F401  (our own env ids)
     from sb3_psmpc import PSMPC
+    from sb3_psmpc.buffers import LabelChunk
     from sb3_psmpc.compare import EVAL_SEED_OFFSET, seeded_evaluation
 
     th.set_num_threads(int(os.environ.get("SB3_PSMPC_THREADS", "1")))
@@ -57,19 +89,29 @@ def run(model_stem: str, env_id: str, seed: int, states: int, refits: list[tuple
     row["actor_loaded"] = actor_return()
     epochs = model.actor_epochs
     refit = refit_again(model)  # every refit starts from the loaded actor, its optimiser and D'
-    began = time.perf_counter()
-    model.actor_epochs = refits[0][1]
-    model.relabel_with_final_planner(states, fit_on=refits[0][0])  # labels once, and runs the first refit
-    row["relabel_s"] = time.perf_counter() - began
-    final_labels = model.replay_buffer.label_chunks[-1]
+    if labels_path is None:
+        began = time.perf_counter()
+        model.actor_epochs = refits[0][1]
+        model.relabel_with_final_planner(states, fit_on=refits[0][0])  # labels once, and runs the first refit
+        row["relabel_s"] = time.perf_counter() - began
+        final_labels = model.replay_buffer.label_chunks[-1]
+    else:
+        final_labels = LabelChunk(model._actor_fits, *read_labels(labels_path, model.actor))
+        row["relabel_s"], row["states"] = float("nan"), len(final_labels.states)  # labelled by an earlier run
+    if save_labels is not None:
+        np.savez(save_labels, states=final_labels.states, labels=final_labels.labels)
     row["final_states"] = len(final_labels.states)
     for index, (fit_on, refit_epochs) in enumerate(refits):
-        if index > 0:
+        if index > 0 or labels_path is not None:
             model.actor_epochs = refit_epochs
             refit(final_labels, fit_on)
         actor = actor_return()
-        row[f"actor_{fit_on}_{refit_epochs}"] = actor
-        row[f"fraction_{fit_on}_{refit_epochs}"] = fraction_from_random(actor, planner, base)
+        name, repeat = f"{fit_on}_{refit_epochs}", 1
+        while f"actor_{name}" + (f"_r{repeat}" if repeat > 1 else "") in row:
+            repeat += 1
+        name += f"_r{repeat}" if repeat > 1 else ""
+        row[f"actor_{name}"] = actor
+        row[f"fraction_{name}"] = fraction_from_random(actor, planner, base)
     row["fraction_loaded"] = fraction_from_random(row["actor_loaded"], planner, base)
     model.actor_epochs = epochs
     print(json.dumps(row), flush=True)
@@ -85,8 +127,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--refits", nargs="+", type=parse_refit, default=[("final", 100), ("kept", 100)])
     parser.add_argument("--n-eval-episodes", type=int, default=10)
     parser.add_argument("--out", default="results/refit_saved/results.csv")
+    parser.add_argument("--labels", default=None, help="refit from the final labels an earlier --save-labels wrote")
+    parser.add_argument("--save-labels", default=None, help="write the final labels to this .npz")
     args = parser.parse_args(argv)
-    row = run(args.model, args.env, args.seed, args.states, args.refits, args.n_eval_episodes)
+    row = run(args.model, args.env, args.seed, args.states, args.refits, args.n_eval_episodes, args.labels, args.save_labels)
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out, "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(row))
