@@ -106,10 +106,11 @@ def run(
             model.actor_epochs = refit_epochs
             refit(final_labels, fit_on)
         actor = actor_return()
-        name, repeat = f"{fit_on}_{refit_epochs}", 1
-        while f"actor_{name}" + (f"_r{repeat}" if repeat > 1 else "") in row:
+        entry = name = f"{fit_on}_{refit_epochs}"
+        repeat = 1
+        while f"actor_{name}" in row:  # the same entry again: its own columns
             repeat += 1
-        name += f"_r{repeat}" if repeat > 1 else ""
+            name = f"{entry}_r{repeat}"
         row[f"actor_{name}"] = actor
         row[f"fraction_{name}"] = fraction_from_random(actor, planner, base)
     row["fraction_loaded"] = fraction_from_random(row["actor_loaded"], planner, base)
