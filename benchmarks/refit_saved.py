@@ -131,6 +131,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--labels", default=None, help="refit from the final labels an earlier --save-labels wrote")
     parser.add_argument("--save-labels", default=None, help="write the final labels to this .npz")
     args = parser.parse_args(argv)
+    if args.save_labels is not None:  # made before the hour of labelling, not after it
+        os.makedirs(os.path.dirname(os.path.abspath(args.save_labels)), exist_ok=True)
     row = run(args.model, args.env, args.seed, args.states, args.refits, args.n_eval_episodes, args.labels, args.save_labels)
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out, "w", newline="") as f:
