@@ -13,6 +13,10 @@ instead of labelling again (every ``--refits`` entry then starts from the loaded
 Such a refit draws its minibatches afresh, so it repeats a refit of the labelling run in distribution, not bit for
 bit; an entry given twice is fitted twice (its second columns end in ``_r2``), which measures that spread.
 
+``--fresh-actor`` refits a newly initialised actor of the loaded one's size instead (its own optimiser), and
+``--actor-features NAME`` does so with those extra inputs (``ActorPolicy(obs_features=NAME)``, e.g.
+``arm_fingertip_to_goal``), whose input layer the loaded actor lacks.
+
     python benchmarks/refit_saved.py --model results/final_relabel/models/sb3_psmpc_Arm7DoFReach-v0_1 --seed 1 \
         --states 15000 --refits final:100 kept:100 final:300 --out results/refit_saved/s1.csv \
         --save-labels results/refit_saved/s1.npz
@@ -65,12 +69,14 @@ def run(
     n_eval: int,
     labels_path: str | None = None,
     save_labels: str | None = None,
+    fresh_actor: bool = False,
+    actor_features: str | None = None,
 ) -> dict[str, Any]:
     import torch as th
     from stable_baselines3.common.env_util import make_vec_env
 
     import sb3_psmpc.envs  # noqa: F401  (our own env ids)
-    from sb3_psmpc import PSMPC
+    from sb3_psmpc import PSMPC, ActorPolicy
     from sb3_psmpc.buffers import LabelChunk
     from sb3_psmpc.compare import EVAL_SEED_OFFSET, seeded_evaluation
 
@@ -87,6 +93,11 @@ def run(
 
     row: dict[str, Any] = dict(env_id=env_id, seed=seed, states=states, planner=planner, random=base)
     row["actor_loaded"] = actor_return()
+    row["refit_from"] = "fresh" if fresh_actor or actor_features else "loaded"
+    row["actor_features"] = actor_features or ""
+    if fresh_actor or actor_features:
+        params = {**model.actor._get_constructor_parameters(), "obs_features": actor_features}
+        model.policy.actor = ActorPolicy(**params).to(model.device)
     epochs = model.actor_epochs
     refit = refit_again(model)  # every refit starts from the loaded actor, its optimiser and D'
     if labels_path is None:
@@ -130,10 +141,23 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", default="results/refit_saved/results.csv")
     parser.add_argument("--labels", default=None, help="refit from the final labels an earlier --save-labels wrote")
     parser.add_argument("--save-labels", default=None, help="write the final labels to this .npz")
+    parser.add_argument("--fresh-actor", action="store_true", help="refit a newly initialised actor, not the loaded one")
+    parser.add_argument("--actor-features", default=None, help="refit a fresh actor with these obs_features")
     args = parser.parse_args(argv)
     if args.save_labels is not None:  # made before the hour of labelling, not after it
         os.makedirs(os.path.dirname(os.path.abspath(args.save_labels)), exist_ok=True)
-    row = run(args.model, args.env, args.seed, args.states, args.refits, args.n_eval_episodes, args.labels, args.save_labels)
+    row = run(
+        args.model,
+        args.env,
+        args.seed,
+        args.states,
+        args.refits,
+        args.n_eval_episodes,
+        args.labels,
+        args.save_labels,
+        args.fresh_actor,
+        args.actor_features,
+    )
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out, "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(row))

@@ -21,6 +21,7 @@ from stable_baselines3.common.policies import BasePolicy
 
 from sb3_psmpc.dynamics import ProbabilisticEnsemble
 from sb3_psmpc.planning import PROPAGATIONS, Planner, TrajectoryEvaluator, make_optimizer, make_terminal_cost
+from sb3_psmpc.rewards import resolve_actor_features
 
 __all__ = ["MPCPolicy", "ActorPolicy", "PlanState"]
 
@@ -496,6 +497,10 @@ class ActorPolicy(BasePolicy):
     :param activation: ``"relu"``, ``"silu"``, ``"tanh"`` or ``"elu"``
     :param learning_rate: Adam rate of :meth:`fit`
     :param log_std_bounds: clamp of the state-dependent log standard deviation
+    :param obs_features: extra inputs: a batched torch function ``(N, obs_dim) -> (N, k)`` of the observation, or
+        the name it is registered under (:func:`~sb3_psmpc.rewards.register_actor_features`; our arm registers
+        ``"arm_fingertip_to_goal"``), whose outputs join the observation as the MLP's inputs; ``None``: the
+        observation alone. A name persists through save/load; so does a module-level function, by reference
     """
 
     # Registered as buffers in __init__; declared here so type checkers see tensors, not ``Tensor | Module``.
@@ -513,6 +518,7 @@ class ActorPolicy(BasePolicy):
         activation: str = "relu",
         learning_rate: float = 1e-3,
         log_std_bounds: tuple[float, float] = (-5.0, 1.0),
+        obs_features: Callable[[th.Tensor], th.Tensor] | str | None = None,
     ) -> None:
         super().__init__(observation_space, action_space)
         assert isinstance(observation_space, spaces.Box) and isinstance(action_space, spaces.Box)
@@ -523,17 +529,21 @@ class ActorPolicy(BasePolicy):
         self.activation = activation
         self.learning_rate = learning_rate
         self.log_std_bounds = tuple(log_std_bounds)
-        obs_dim = int(np.prod(observation_space.shape))
+        self.obs_dim = obs_dim = int(np.prod(observation_space.shape))
         self.action_dim = int(np.prod(action_space.shape))
+        self.obs_features = obs_features
+        self._features_fn = resolve_actor_features(obs_features)
+        input_dim = obs_dim + self._feature_dim(obs_dim)
         layers: list[th.nn.Module] = []
-        width = obs_dim
+        width = input_dim
         for hidden in self.net_arch:
             layers += [th.nn.Linear(width, hidden), activations[activation]()]
             width = hidden
         self.body = th.nn.Sequential(*layers)
         self.head = th.nn.Linear(width, 2 * self.action_dim)
-        self.register_buffer("obs_mean", th.zeros(obs_dim))
-        self.register_buffer("obs_std", th.ones(obs_dim))
+        # Statistics of the MLP's inputs: the observation and its features.
+        self.register_buffer("obs_mean", th.zeros(input_dim))
+        self.register_buffer("obs_std", th.ones(input_dim))
         self.register_buffer("action_low", th.as_tensor(action_space.low, dtype=th.float32))
         self.register_buffer("action_high", th.as_tensor(action_space.high, dtype=th.float32))
         self.optimizer = th.optim.Adam(self.parameters(), lr=learning_rate)
@@ -545,11 +555,29 @@ class ActorPolicy(BasePolicy):
             activation=self.activation,
             learning_rate=self.learning_rate,
             log_std_bounds=self.log_std_bounds,
+            obs_features=self.obs_features,
         )
         return data
 
+    def _feature_dim(self, obs_dim: int) -> int:
+        if self._features_fn is None:
+            return 0
+        probe = self._features_fn(th.zeros(2, obs_dim))
+        if not isinstance(probe, th.Tensor) or probe.ndim != 2 or probe.shape[0] != 2:
+            shape = tuple(probe.shape) if isinstance(probe, th.Tensor) else type(probe).__name__
+            raise ValueError(f"obs_features must map (N, {obs_dim}) observations to (N, k) features; got {shape} for N=2")
+        return int(probe.shape[1])
+
+    def _inputs(self, obs: th.Tensor) -> th.Tensor:
+        if self._features_fn is None:
+            return obs
+        return th.cat([obs, self._features_fn(obs).to(obs.dtype)], dim=-1)
+
     def _mean_log_std(self, obs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        hidden = self.body((obs - self.obs_mean) / self.obs_std)
+        return self._mean_log_std_of_inputs(self._inputs(obs))
+
+    def _mean_log_std_of_inputs(self, inputs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        hidden = self.body((inputs - self.obs_mean) / self.obs_std)
         raw_mean, log_std = self.head(hidden).split(self.action_dim, dim=-1)
         return th.tanh(raw_mean), log_std.clamp(*self.log_std_bounds)
 
@@ -636,7 +664,10 @@ class ActorPolicy(BasePolicy):
 
     def _numpy_action(self, observation: np.ndarray) -> np.ndarray:
         *weights, half_range, middle = self._numpy_weights()
-        hidden = observation.reshape(-1, weights[0].shape[0]).astype(np.float32, copy=False)
+        hidden = observation.reshape(-1, self.obs_dim).astype(np.float32, copy=False)
+        if self._features_fn is not None:
+            with th.no_grad():
+                hidden = self._inputs(th.from_numpy(hidden)).numpy()
         for layer in range(0, len(weights) - 2, 2):
             hidden = hidden @ weights[layer] + weights[layer + 1]
             if self.activation == "relu":
@@ -661,8 +692,10 @@ class ActorPolicy(BasePolicy):
             raise ValueError(f"fit() needs as many labels as states, and some: got {len(states)} and {len(labels)}")
         obs = th.as_tensor(states, dtype=th.float32, device=self.device)
         act = th.as_tensor(labels, dtype=th.float32, device=self.device)
-        std = obs.std(dim=0) if len(obs) > 1 else th.ones_like(obs[0])
-        self.obs_mean.copy_(obs.mean(dim=0))
+        with th.no_grad():
+            inputs = self._inputs(obs)
+        std = inputs.std(dim=0) if len(inputs) > 1 else th.ones_like(inputs[0])
+        self.obs_mean.copy_(inputs.mean(dim=0))
         self.obs_std.copy_(th.where(std < 1e-6, th.ones_like(std), std))
         self.set_training_mode(True)
         epoch_nll = float("nan")
@@ -671,7 +704,9 @@ class ActorPolicy(BasePolicy):
             total = 0.0
             for start in range(0, len(obs), batch_size):
                 rows = order[start : start + batch_size]
-                loss = -self.log_prob(obs[rows], act[rows]).mean()
+                # log_prob's arithmetic on inputs computed once: the features are not recomputed every epoch.
+                mean, log_std = self._mean_log_std_of_inputs(inputs[rows])
+                loss = -th.distributions.Normal(mean, log_std.exp()).log_prob(self._to_unit(act[rows])).sum(dim=-1).mean()
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 self.optimizer.step()

@@ -177,7 +177,7 @@ class PSMPC(BaseAlgorithm):
         CEM iteration (TD-MPC2's policy prior), so the planner keeps what the actor does when the model rates it
         higher than anything the search found; needs ``distill=True``
     :param policy_kwargs: extra arguments of the policy (``net_arch``, ``activation``, ``optimizer_kwargs``,
-        ``actor_net_arch``, ...)
+        ``actor_net_arch``, ``actor_features``: the actor's ``obs_features``, see :class:`ActorPolicy`, ...)
     :param stats_window_size: episodes averaged for the rollout logs
     :param tensorboard_log: TensorBoard log folder
     :param verbose: 0 silent, 1 training logs, 2 debug
@@ -463,11 +463,14 @@ class PSMPC(BaseAlgorithm):
         )
         user_kwargs = dict(self.policy_kwargs)
         actor_net_arch = user_kwargs.pop("actor_net_arch", None)
+        actor_features = user_kwargs.pop("actor_features", None)
         if self._goal_layout is not None:
             goal = self._goal_layout["desired_goal"]
             policy_kwargs["frozen_obs_dims"] = list(range(goal.start, goal.stop))
         if self.distill:
-            policy_kwargs["actor_kwargs"] = dict(learning_rate=self.actor_learning_rate, net_arch=actor_net_arch)
+            policy_kwargs["actor_kwargs"] = dict(
+                learning_rate=self.actor_learning_rate, net_arch=actor_net_arch, obs_features=actor_features
+            )
         policy_kwargs["plan_with_actor"] = self.plan_with_actor
         policy_kwargs.update(user_kwargs)
         n_envs = self.n_envs

@@ -30,6 +30,9 @@ __all__ = [
     "resolve_reward_fn",
     "resolve_fit_filter",
     "resolve_termination_fn",
+    "ACTOR_FEATURES",
+    "register_actor_features",
+    "resolve_actor_features",
     "is_goal_space",
     "goal_layout",
     "GoalEnvReward",
@@ -38,6 +41,8 @@ __all__ = [
 TransitionFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
 #: A batched NumPy ``(obs, actions, next_obs) -> (N,) bool`` mask of the transitions the model is fitted on.
 FitFilter = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+#: A batched torch ``(N, obs_dim) -> (N, k)`` function of observations whose outputs join them as actor inputs.
+ObsFeatureFn = Callable[[th.Tensor], th.Tensor]
 
 
 @dataclass(frozen=True)
@@ -262,6 +267,22 @@ def resolve_termination_fn(termination_fn: TransitionFn | str | None) -> Transit
 def resolve_reward_fn(reward_fn: TransitionFn | str | None) -> TransitionFn | None:
     """A callable as given, or the planning reward named by a string (see :data:`PLANNING_REWARDS`)."""
     return resolve_named(reward_fn, PLANNING_REWARDS, "reward_fn")
+
+
+#: Extra actor inputs named as ``ActorPolicy(obs_features=<name>)``; our envs add theirs on import of ``sb3_psmpc.envs``.
+ACTOR_FEATURES: dict[str, ObsFeatureFn] = {}
+
+
+def register_actor_features(name: str, features_fn: ObsFeatureFn) -> None:
+    """Make ``features_fn`` (a batched torch function ``(N, obs_dim) -> (N, k)``) nameable as actor inputs."""
+    ACTOR_FEATURES[name] = features_fn
+
+
+def resolve_actor_features(obs_features: ObsFeatureFn | str | None) -> ObsFeatureFn | None:
+    """A callable as given, or the actor features named by a string (see :data:`ACTOR_FEATURES`)."""
+    if isinstance(obs_features, str) and obs_features not in ACTOR_FEATURES:
+        import sb3_psmpc.envs  # noqa: F401  (our envs register their features when imported)
+    return resolve_named(obs_features, ACTOR_FEATURES, "obs_features")
 
 
 def register_reward(

@@ -83,6 +83,61 @@ def test_actor_numpy_predict_matches_torch_and_follows_training(activation: str)
         actor.predict(np.zeros(4, np.float32), deterministic=True)  # wrong shape: SB3's own check still applies
 
 
+def coordinate_gap(obs: th.Tensor) -> th.Tensor:
+    """|x1 - x0|: a feature that no linear function of the observation equals."""
+    return (obs[:, 1:2] - obs[:, :1]).abs()
+
+
+def test_actor_features_let_a_linear_actor_fit_what_the_observation_alone_cannot(tmp_path) -> None:
+    rng = np.random.default_rng(3)
+    states = rng.uniform(-2, 2, size=(2000, 3)).astype(np.float32)
+    gap = np.abs(states[:, 1:2] - states[:, :1])
+    labels = np.repeat(2.0 * np.tanh(gap - 1.0), 2, axis=1).astype(np.float32)  # in ACT's [-2, 2]
+    errors = {}
+    for features in (None, coordinate_gap):
+        th.manual_seed(0)
+        actor = ActorPolicy(OBS, ACT, net_arch=[], learning_rate=1e-2, obs_features=features)  # tanh(linear)
+        actor.fit(states, labels, epochs=30, batch_size=128)
+        errors[features is None] = float(np.abs(actor.predict(states, deterministic=True)[0] - labels).mean())
+    assert errors[False] < 0.05 < 0.3 < errors[True], errors
+    # The features join the normaliser's inputs; the NumPy path computes them too; save/load keeps them.
+    assert actor.obs_mean.shape == (4,)
+    with th.no_grad():
+        torch_actions = actor(th.as_tensor(states[:50])).numpy()
+    np.testing.assert_allclose(actor.predict(states[:50], deterministic=True)[0], torch_actions, atol=1e-5)
+    actor.save(str(tmp_path / "actor.pt"))
+    loaded = ActorPolicy.load(str(tmp_path / "actor.pt"))
+    assert loaded.obs_features is coordinate_gap
+    np.testing.assert_array_equal(loaded.predict(states, deterministic=True)[0], actor.predict(states, deterministic=True)[0])
+
+
+def test_actor_features_are_named_or_refused_clearly() -> None:
+    with pytest.raises(ValueError, match="Unknown obs_features name 'no_such_features'"):
+        ActorPolicy(OBS, ACT, obs_features="no_such_features")
+    with pytest.raises(ValueError, match=r"obs_features must map \(N, 3\) observations to \(N, k\) features"):
+        ActorPolicy(OBS, ACT, obs_features=lambda obs: obs.sum(dim=1))  # (N,), not (N, k)
+    arm = gym.make("sb3_psmpc/Arm7DoFReach-v0")
+    actor = ActorPolicy(arm.observation_space, arm.action_space, obs_features="arm_fingertip_to_goal")
+    assert actor.obs_mean.shape == (17 + 3,)
+
+
+def test_psmpc_actor_features_reach_the_actor_and_survive_save_and_load(tiny_kwargs, tmp_path) -> None:
+    tiny_kwargs["policy_kwargs"]["actor_features"] = "pendulum_angle_for_test"
+    from sb3_psmpc.rewards import register_actor_features
+
+    register_actor_features("pendulum_angle_for_test", lambda obs: th.atan2(obs[:, 1:2], obs[:, :1]))
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, distill=True, actor_epochs=2, **tiny_kwargs)
+    assert model.actor is not None and model.actor.obs_features == "pendulum_angle_for_test"
+    model.learn(260)  # one actor fit inside learn, on the features too
+    assert model.actor.obs_std.shape == (4,) and float(model.actor.obs_std[3]) != 1.0
+    model.save(tmp_path / "m.zip")
+    loaded = PSMPC.load(tmp_path / "m.zip")
+    assert loaded.actor is not None and loaded.actor.obs_features == "pendulum_angle_for_test"
+    obs = np.array([[0.6, 0.8, 0.3], [-1.0, 0.0, -2.0]], dtype=np.float32)
+    before, after = model.actor.predict(obs, deterministic=True)[0], loaded.actor.predict(obs, deterministic=True)[0]
+    np.testing.assert_array_equal(after, before)
+
+
 @pytest.fixture(scope="module")
 def distilled():
     model = PSMPC(

@@ -20,6 +20,7 @@ from sb3_psmpc.envs import (
     Arm7DoFReachEnv,
     PointMassEnv,
     arm_end_effector,
+    arm_fingertip_to_goal,
     arm_reward,
     arm_termination,
     point_mass_reward,
@@ -115,6 +116,21 @@ def test_fk_matches_mujoco() -> None:
     np.testing.assert_allclose(env.end_effector_position(), arm_end_effector(torch.as_tensor(obs[3:10])).numpy(), atol=1e-10)
     with pytest.raises(ValueError):
         arm_end_effector(torch.zeros(5, 6))
+
+
+def test_arm_fingertip_to_goal_is_the_sites_offset_from_the_goal_along_real_episodes() -> None:
+    env = cast(Arm7DoFReachEnv, gym.make(ARM_REACH_ID).unwrapped)
+    rng = np.random.default_rng(4)
+    observations, offsets = [], []
+    for seed in range(3):
+        obs, _ = env.reset(seed=seed)
+        for _ in range(20):
+            observations.append(obs)
+            offsets.append(env.end_effector_position() - env.goal)
+            obs, *_ = env.step(rng.uniform(-1, 1, 7).astype(np.float32))
+    features = arm_fingertip_to_goal(torch.as_tensor(np.array(observations)))
+    assert features.shape == (60, 3)
+    np.testing.assert_allclose(features.numpy(), np.array(offsets), atol=1e-9)
 
 
 def test_arm_reward_matches_env(arm: gym.Env) -> None:

@@ -9,7 +9,7 @@ from __future__ import annotations
 import gymnasium
 
 from sb3_psmpc.envs.arm import Arm7DoFReachEnv
-from sb3_psmpc.envs.kinematics import arm_end_effector, arm_reward, arm_termination
+from sb3_psmpc.envs.kinematics import arm_end_effector, arm_fingertip_to_goal, arm_reward, arm_termination
 from sb3_psmpc.envs.point_mass import PointMassEnv, point_mass_reward, point_mass_termination
 
 __all__ = [
@@ -18,6 +18,7 @@ __all__ = [
     "Arm7DoFReachEnv",
     "PointMassEnv",
     "arm_end_effector",
+    "arm_fingertip_to_goal",
     "arm_reward",
     "arm_termination",
     "point_mass_reward",
@@ -41,10 +42,11 @@ _register()
 
 def _register_rewards() -> None:
     # Our envs' rewards are exact batched torch functions: tell the planner about them by env id.
-    from sb3_psmpc.rewards import register_reward
+    from sb3_psmpc.rewards import register_actor_features, register_reward
 
     register_reward(ARM_REACH_ID, arm_reward, None, "exact: batched forward kinematics in torch", exact=True)
     register_reward(POINT_MASS_ID, point_mass_reward, None, "exact", exact=True)
+    register_actor_features("arm_fingertip_to_goal", arm_fingertip_to_goal)
 
 
 _register_rewards()

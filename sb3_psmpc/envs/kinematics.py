@@ -97,6 +97,18 @@ def arm_reward(
     return -(dist_sq + ctrl_cost_weight * ctrl_cost)
 
 
+def arm_fingertip_to_goal(obs: torch.Tensor) -> torch.Tensor:
+    """Actor features of ``Arm7DoFReach-v0``: the fingertip's offset from the goal, ``g(x) - goal``, shape (..., 3).
+
+    The observation holds the goal and the joint angles but not where the fingertip is; an actor that must infer
+    ``g(x)`` from 100-odd goals of training generalises poorly to new ones (docs/benchmarks.md, "Distillation",
+    twenty-third session), while the planner computes it exactly. Registered as ``obs_features="arm_fingertip_to_goal"``.
+
+    :param obs: observations, shape (..., 17).
+    """
+    return arm_end_effector(obs[..., _QPOS]) - obs[..., _GOAL]
+
+
 def arm_termination(obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
     """Termination function of ``Arm7DoFReach-v0``: the task never terminates (only the time limit truncates).
 
