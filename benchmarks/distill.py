@@ -74,13 +74,18 @@ def refit_again(model: Any) -> Callable[[Any, str], None]:
 
 
 def latency(model_path: str, env_id: str, n_actor: int = 1000, n_planner: int = 20) -> tuple[float, float]:
-    """Median seconds per single-observation action of the actor and of the planner."""
+    """Median seconds per single-observation action of the actor and of the planner of a saved model."""
+    from sb3_psmpc import PSMPC
+
+    return latency_of(PSMPC.load(model_path, device="cpu"), env_id, n_actor, n_planner)
+
+
+def latency_of(model: Any, env_id: str, n_actor: int = 1000, n_planner: int = 20) -> tuple[float, float]:
+    """Median seconds per single-observation action of ``model``'s actor and of its planner."""
     import gymnasium as gym
 
     import sb3_psmpc.envs  # noqa: F401
-    from sb3_psmpc import PSMPC
 
-    model = PSMPC.load(model_path, device="cpu")
     obs, _ = gym.make(env_id).reset(seed=0)
     assert model.actor is not None
 

@@ -5,7 +5,8 @@ loaded actor and the planner, then has the final planner label the buffer's most
 their episodes (:meth:`~sb3_psmpc.PSMPC.relabel_with_final_planner`; the labelling is done once) and scores one
 actor per ``--refits`` entry, each refitted from the loaded actor and optimiser: ``final:E`` on the final labels
 alone, ``kept:E`` on them plus every label D' kept, both for E epochs. ``--states`` of the buffer's size relabels
-all of D with the final planner. Fractions are from the random policy's return on the same start states.
+all of D with the final planner. Fractions are from the random policy's return on the same start states. The
+last refit's actor and the planner are timed at the end (one observation, median of 1,000 and 20 calls).
 
 The labelling is the slow part (about an hour for the arm's 15,000 states at one thread): ``--save-labels PATH``
 writes the final labels to an ``.npz`` (``states``, ``labels``), and ``--labels PATH`` refits from such a file
@@ -35,7 +36,7 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from distill import fraction_from_random, random_return, refit_again  # noqa: E402
+from distill import fraction_from_random, latency_of, random_return, refit_again  # noqa: E402
 
 
 def parse_refit(text: str) -> tuple[str, int]:
@@ -125,6 +126,9 @@ def run(
         row[f"actor_{name}"] = actor
         row[f"fraction_{name}"] = fraction_from_random(actor, planner, base)
     row["fraction_loaded"] = fraction_from_random(row["actor_loaded"], planner, base)
+    # Of the last refit's actor (its features included) and the planner, one observation each, in this run.
+    row["actor_s"], row["planner_s"] = latency_of(model, env_id)
+    row["planner_over_actor"] = row["planner_s"] / row["actor_s"]
     model.actor_epochs = epochs
     print(json.dumps(row), flush=True)
     return row
