@@ -31,20 +31,27 @@ _GOAL = slice(0, 3)
 _QPOS = slice(3, 3 + ARM_N_JOINTS)
 
 
-def _axis_rotation(axis: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
-    """Rodrigues' formula ``I + sin(q) K + (1 - cos(q)) K^2`` for a fixed unit axis and batched angles.
+# Per (dtype, device): the joints' constant Rodrigues terms, stacked, so that one batched expression gives all seven
+# rotations. Built once: creating these small tensors on every call cost more than the kinematics of one state.
+_FK_CONSTANTS: dict[tuple[torch.dtype, torch.device], tuple[torch.Tensor, ...]] = {}
 
-    :param axis: unit rotation axis, shape (3,).
-    :param angle: angles, shape (...).
-    :return: rotation matrices, shape (..., 3, 3).
-    """
-    x, y, z = axis.unbind()
-    zero = torch.zeros((), dtype=axis.dtype, device=axis.device)
-    skew = torch.stack([torch.stack([zero, -z, y]), torch.stack([z, zero, -x]), torch.stack([-y, x, zero])])
-    eye = torch.eye(3, dtype=axis.dtype, device=axis.device)
-    s = torch.sin(angle)[..., None, None]
-    c = torch.cos(angle)[..., None, None]
-    return eye + s * skew + (1.0 - c) * (skew @ skew)
+
+def _fk_constants(dtype: torch.dtype, device: torch.device) -> tuple[torch.Tensor, ...]:
+    """``K`` and ``K^2`` of each joint axis (Rodrigues: ``R(q) = I + sin(q) K + (1 - cos(q)) K^2`` for a unit axis),
+    shape (7, 3, 3) each, the joint offsets (7, 3, 1), the base position (3,) and the fingertip offset (3, 1)."""
+    key = (dtype, device)
+    if key not in _FK_CONSTANTS:
+        skews = []
+        for joint in ARM_JOINTS:
+            x, y, z = joint.axis
+            skews.append([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+        skew = torch.tensor(skews, dtype=torch.float64)
+        offsets = torch.tensor([joint.offset for joint in ARM_JOINTS], dtype=torch.float64)[..., None]
+        base_pos = torch.tensor(ARM_BASE_POS, dtype=torch.float64)
+        end_offset = torch.tensor(ARM_END_EFFECTOR_OFFSET, dtype=torch.float64)[:, None]
+        constants = (skew, skew @ skew, offsets, base_pos, end_offset)
+        _FK_CONSTANTS[key] = tuple(c.to(dtype=dtype, device=device) for c in constants)
+    return _FK_CONSTANTS[key]
 
 
 def arm_end_effector(joint_angles: torch.Tensor) -> torch.Tensor:
@@ -57,19 +64,19 @@ def arm_end_effector(joint_angles: torch.Tensor) -> torch.Tensor:
     if joint_angles.shape[-1] != ARM_N_JOINTS:
         raise ValueError(f"expected joint angles of shape (..., {ARM_N_JOINTS}), got {tuple(joint_angles.shape)}")
     q = joint_angles if joint_angles.is_floating_point() else joint_angles.to(torch.get_default_dtype())
-
-    def vec(values: tuple[float, float, float]) -> torch.Tensor:
-        return torch.tensor(values, dtype=q.dtype, device=q.device)
-
-    batch = q.shape[:-1]
-    rot = torch.eye(3, dtype=q.dtype, device=q.device).expand(*batch, 3, 3)
-    pos = vec(ARM_BASE_POS).expand(*batch, 3)
+    skew, skew_sq, offsets, base_pos, end_offset = _fk_constants(q.dtype, q.device)
+    eye = torch.eye(3, dtype=q.dtype, device=q.device)
+    # All seven joint rotations at once, shape (..., 7, 3, 3).
+    rotations = eye + torch.sin(q)[..., None, None] * skew + (1.0 - torch.cos(q))[..., None, None] * skew_sq
+    pos = base_pos.expand(*q.shape[:-1], 3)
+    rot: torch.Tensor | None = None  # the identity before the first joint
     for i, joint in enumerate(ARM_JOINTS):
         # Co-located joints (offset 0) are common in the chain; skipping them saves a batched matmul each.
         if any(joint.offset):
-            pos = pos + (rot @ vec(joint.offset)[:, None])[..., 0]
-        rot = rot @ _axis_rotation(vec(joint.axis), q[..., i])
-    return pos + (rot @ vec(ARM_END_EFFECTOR_OFFSET)[:, None])[..., 0]
+            pos = pos + (offsets[i, :, 0] if rot is None else (rot @ offsets[i])[..., 0])
+        rot = rotations[..., i, :, :] if rot is None else rot @ rotations[..., i, :, :]
+    assert rot is not None
+    return pos + (rot @ end_offset)[..., 0]
 
 
 def arm_reward(
