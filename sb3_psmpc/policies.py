@@ -21,7 +21,7 @@ from stable_baselines3.common.policies import BasePolicy
 
 from sb3_psmpc.dynamics import ProbabilisticEnsemble
 from sb3_psmpc.planning import PROPAGATIONS, Planner, TrajectoryEvaluator, make_optimizer, make_terminal_cost
-from sb3_psmpc.rewards import resolve_actor_features
+from sb3_psmpc.rewards import ACTOR_FEATURES_NUMPY, resolve_actor_features
 
 __all__ = ["MPCPolicy", "ActorPolicy", "PlanState"]
 
@@ -533,6 +533,7 @@ class ActorPolicy(BasePolicy):
         self.action_dim = int(np.prod(action_space.shape))
         self.obs_features = obs_features
         self._features_fn = resolve_actor_features(obs_features)
+        self._features_numpy = ACTOR_FEATURES_NUMPY.get(obs_features) if isinstance(obs_features, str) else None
         input_dim = obs_dim + self._feature_dim(obs_dim)
         layers: list[th.nn.Module] = []
         width = input_dim
@@ -665,7 +666,9 @@ class ActorPolicy(BasePolicy):
     def _numpy_action(self, observation: np.ndarray) -> np.ndarray:
         *weights, half_range, middle = self._numpy_weights()
         hidden = observation.reshape(-1, self.obs_dim).astype(np.float32, copy=False)
-        if self._features_fn is not None:
+        if self._features_numpy is not None:
+            hidden = np.concatenate([hidden, self._features_numpy(hidden).astype(np.float32)], axis=-1)
+        elif self._features_fn is not None:
             with th.no_grad():
                 hidden = self._inputs(th.from_numpy(hidden)).numpy()
         for layer in range(0, len(weights) - 2, 2):

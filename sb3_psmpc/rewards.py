@@ -31,6 +31,7 @@ __all__ = [
     "resolve_fit_filter",
     "resolve_termination_fn",
     "ACTOR_FEATURES",
+    "ACTOR_FEATURES_NUMPY",
     "register_actor_features",
     "resolve_actor_features",
     "is_goal_space",
@@ -271,11 +272,23 @@ def resolve_reward_fn(reward_fn: TransitionFn | str | None) -> TransitionFn | No
 
 #: Extra actor inputs named as ``ActorPolicy(obs_features=<name>)``; our envs add theirs on import of ``sb3_psmpc.envs``.
 ACTOR_FEATURES: dict[str, ObsFeatureFn] = {}
+#: NumPy twins of some of them, for the actor's single-observation fast path.
+ACTOR_FEATURES_NUMPY: dict[str, Callable[[np.ndarray], np.ndarray]] = {}
 
 
-def register_actor_features(name: str, features_fn: ObsFeatureFn) -> None:
-    """Make ``features_fn`` (a batched torch function ``(N, obs_dim) -> (N, k)``) nameable as actor inputs."""
+def register_actor_features(
+    name: str, features_fn: ObsFeatureFn, numpy_fn: Callable[[np.ndarray], np.ndarray] | None = None
+) -> None:
+    """Make ``features_fn`` (a batched torch function ``(N, obs_dim) -> (N, k)``) nameable as actor inputs.
+
+    :param numpy_fn: the same function on NumPy arrays, if there is one: the actor's deterministic CPU ``predict``
+        then computes the features without torch (faster for one observation)
+    """
     ACTOR_FEATURES[name] = features_fn
+    if numpy_fn is not None:
+        ACTOR_FEATURES_NUMPY[name] = numpy_fn
+    else:
+        ACTOR_FEATURES_NUMPY.pop(name, None)
 
 
 def resolve_actor_features(obs_features: ObsFeatureFn | str | None) -> ObsFeatureFn | None:

@@ -117,8 +117,16 @@ def test_actor_features_are_named_or_refused_clearly() -> None:
     with pytest.raises(ValueError, match=r"obs_features must map \(N, 3\) observations to \(N, k\) features"):
         ActorPolicy(OBS, ACT, obs_features=lambda obs: obs.sum(dim=1))  # (N,), not (N, k)
     arm = gym.make("sb3_psmpc/Arm7DoFReach-v0")
-    actor = ActorPolicy(arm.observation_space, arm.action_space, obs_features="arm_fingertip_to_goal")
+    actor = ActorPolicy(arm.observation_space, arm.action_space, net_arch=[32], obs_features="arm_fingertip_to_goal")
     assert actor.obs_mean.shape == (17 + 3,)
+    # Its deterministic predict computes the features with their NumPy twin: the same actions as the torch path.
+    states = np.stack([arm.reset(seed=seed)[0] for seed in range(40)]).astype(np.float32)
+    states[:, 3:] += np.random.default_rng(5).normal(0.0, 0.5, size=(40, 14)).astype(np.float32)
+    actor.fit(states, np.tanh(states[:, 3:10]), epochs=2)
+    with th.no_grad():
+        torch_actions = actor(th.as_tensor(states)).numpy()
+    np.testing.assert_allclose(actor.predict(states, deterministic=True)[0], torch_actions, atol=1e-5)
+    np.testing.assert_allclose(actor.predict(states[3], deterministic=True)[0], torch_actions[3], atol=1e-5)
 
 
 def test_psmpc_actor_features_reach_the_actor_and_survive_save_and_load(tiny_kwargs, tmp_path) -> None:

@@ -21,6 +21,7 @@ from sb3_psmpc.envs import (
     PointMassEnv,
     arm_end_effector,
     arm_fingertip_to_goal,
+    arm_fingertip_to_goal_numpy,
     arm_reward,
     arm_termination,
     point_mass_reward,
@@ -131,6 +132,9 @@ def test_arm_fingertip_to_goal_is_the_sites_offset_from_the_goal_along_real_epis
     features = arm_fingertip_to_goal(torch.as_tensor(np.array(observations)))
     assert features.shape == (60, 3)
     np.testing.assert_allclose(features.numpy(), np.array(offsets), atol=1e-9)
+    # The NumPy twin (the actor's single-observation path), on a batch and on one observation.
+    np.testing.assert_allclose(arm_fingertip_to_goal_numpy(np.array(observations)), np.array(offsets), atol=1e-9)
+    np.testing.assert_allclose(arm_fingertip_to_goal_numpy(observations[7]), offsets[7], atol=1e-9)
 
 
 def test_arm_reward_matches_env(arm: gym.Env) -> None:

@@ -9,7 +9,13 @@ from __future__ import annotations
 import gymnasium
 
 from sb3_psmpc.envs.arm import Arm7DoFReachEnv
-from sb3_psmpc.envs.kinematics import arm_end_effector, arm_fingertip_to_goal, arm_reward, arm_termination
+from sb3_psmpc.envs.kinematics import (
+    arm_end_effector,
+    arm_fingertip_to_goal,
+    arm_fingertip_to_goal_numpy,
+    arm_reward,
+    arm_termination,
+)
 from sb3_psmpc.envs.point_mass import PointMassEnv, point_mass_reward, point_mass_termination
 
 __all__ = [
@@ -19,6 +25,7 @@ __all__ = [
     "PointMassEnv",
     "arm_end_effector",
     "arm_fingertip_to_goal",
+    "arm_fingertip_to_goal_numpy",
     "arm_reward",
     "arm_termination",
     "point_mass_reward",
@@ -46,7 +53,7 @@ def _register_rewards() -> None:
 
     register_reward(ARM_REACH_ID, arm_reward, None, "exact: batched forward kinematics in torch", exact=True)
     register_reward(POINT_MASS_ID, point_mass_reward, None, "exact", exact=True)
-    register_actor_features("arm_fingertip_to_goal", arm_fingertip_to_goal)
+    register_actor_features("arm_fingertip_to_goal", arm_fingertip_to_goal, arm_fingertip_to_goal_numpy)
 
 
 _register_rewards()

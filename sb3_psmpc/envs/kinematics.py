@@ -10,6 +10,7 @@ Observation layout (17 numbers): ``[goal xyz (3), joint angles (7), joint veloci
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from sb3_psmpc.envs.arm_model import ARM_BASE_POS, ARM_END_EFFECTOR_OFFSET, ARM_JOINTS
@@ -79,6 +80,34 @@ def arm_end_effector(joint_angles: torch.Tensor) -> torch.Tensor:
     return pos + (rot @ end_offset)[..., 0]
 
 
+_FK_CONSTANTS_NUMPY: list[np.ndarray] = []  # the float64 constants as NumPy arrays, and I
+
+
+def arm_end_effector_numpy(joint_angles: np.ndarray) -> np.ndarray:
+    """:func:`arm_end_effector` in NumPy (float64), for single observations: an actor acting on one state at a time
+    pays torch's per-operation overhead on every one of the ~25 small operations (NumPy's is ~10x smaller).
+
+    :param joint_angles: joint angles in radians, shape (..., 7).
+    :return: positions, shape (..., 3), float64.
+    """
+    q = np.asarray(joint_angles, dtype=np.float64)
+    if q.shape[-1] != ARM_N_JOINTS:
+        raise ValueError(f"expected joint angles of shape (..., {ARM_N_JOINTS}), got {q.shape}")
+    if not _FK_CONSTANTS_NUMPY:
+        _FK_CONSTANTS_NUMPY.extend(c.numpy() for c in _fk_constants(torch.float64, torch.device("cpu")))
+        _FK_CONSTANTS_NUMPY.append(np.eye(3))
+    skew, skew_sq, offsets, base_pos, end_offset, eye = _FK_CONSTANTS_NUMPY
+    rotations = eye + np.sin(q)[..., None, None] * skew + (1.0 - np.cos(q))[..., None, None] * skew_sq
+    pos = np.broadcast_to(base_pos, (*q.shape[:-1], 3))
+    rot: np.ndarray | None = None
+    for i, joint in enumerate(ARM_JOINTS):
+        if any(joint.offset):
+            pos = pos + (offsets[i, :, 0] if rot is None else (rot @ offsets[i])[..., 0])
+        rot = rotations[..., i, :, :] if rot is None else rot @ rotations[..., i, :, :]
+    assert rot is not None
+    return pos + (rot @ end_offset)[..., 0]
+
+
 def arm_reward(
     obs: torch.Tensor,
     action: torch.Tensor,
@@ -114,6 +143,12 @@ def arm_fingertip_to_goal(obs: torch.Tensor) -> torch.Tensor:
     :param obs: observations, shape (..., 17).
     """
     return arm_end_effector(obs[..., _QPOS]) - obs[..., _GOAL]
+
+
+def arm_fingertip_to_goal_numpy(obs: np.ndarray) -> np.ndarray:
+    """:func:`arm_fingertip_to_goal` in NumPy (float64): the actor's fast path for one observation."""
+    obs = np.asarray(obs)
+    return arm_end_effector_numpy(obs[..., _QPOS]) - obs[..., _GOAL]
 
 
 def arm_termination(obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
