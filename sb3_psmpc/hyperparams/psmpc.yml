@@ -186,3 +186,6 @@ sb3_psmpc/Arm7DoFReach-v0:
     net_arch: [200, 200, 200]
     # The goal (obs 0-2) is constant within an episode: the planner copies it instead of predicting it.
     frozen_obs_dims: [0, 1, 2]
+    # With distill=True: the actor also sees the fingertip's offset from the goal (forward kinematics), without
+    # which it generalised poorly to new goals (docs/benchmarks.md, "Distillation", twenty-third session).
+    actor_features: arm_fingertip_to_goal
