@@ -10,6 +10,8 @@ Observation layout (17 numbers): ``[goal xyz (3), joint angles (7), joint veloci
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import torch
 
@@ -69,8 +71,12 @@ def arm_end_effector(joint_angles: torch.Tensor) -> torch.Tensor:
     eye = torch.eye(3, dtype=q.dtype, device=q.device)
     # All seven joint rotations at once, shape (..., 7, 3, 3).
     rotations = eye + torch.sin(q)[..., None, None] * skew + (1.0 - torch.cos(q))[..., None, None] * skew_sq
-    pos = base_pos.expand(*q.shape[:-1], 3)
-    rot: torch.Tensor | None = None  # the identity before the first joint
+    return _chain(rotations, offsets, base_pos.expand(*q.shape[:-1], 3), end_offset)
+
+
+def _chain(rotations: Any, offsets: Any, pos: Any, end_offset: Any) -> Any:
+    """The fingertip from the joint rotations (..., 7, 3, 3), down the chain: the same code for torch and NumPy."""
+    rot = None  # the identity before the first joint
     for i, joint in enumerate(ARM_JOINTS):
         # Co-located joints (offset 0) are common in the chain; skipping them saves a batched matmul each.
         if any(joint.offset):
@@ -98,14 +104,7 @@ def arm_end_effector_numpy(joint_angles: np.ndarray) -> np.ndarray:
         _FK_CONSTANTS_NUMPY.append(np.eye(3))
     skew, skew_sq, offsets, base_pos, end_offset, eye = _FK_CONSTANTS_NUMPY
     rotations = eye + np.sin(q)[..., None, None] * skew + (1.0 - np.cos(q))[..., None, None] * skew_sq
-    pos = np.broadcast_to(base_pos, (*q.shape[:-1], 3))
-    rot: np.ndarray | None = None
-    for i, joint in enumerate(ARM_JOINTS):
-        if any(joint.offset):
-            pos = pos + (offsets[i, :, 0] if rot is None else (rot @ offsets[i])[..., 0])
-        rot = rotations[..., i, :, :] if rot is None else rot @ rotations[..., i, :, :]
-    assert rot is not None
-    return pos + (rot @ end_offset)[..., 0]
+    return _chain(rotations, offsets, np.broadcast_to(base_pos, (*q.shape[:-1], 3)), end_offset)
 
 
 def arm_reward(
