@@ -595,7 +595,11 @@ class ActorPolicy(BasePolicy):
 
     def log_prob(self, obs: th.Tensor, action: th.Tensor) -> th.Tensor:
         """``log p(u | x)`` of env-scale actions, summed over action dims, shape ``(N,)``."""
-        return self.distribution(obs).log_prob(self._to_unit(action)).sum(dim=-1)
+        return self._log_prob_of_inputs(self._inputs(obs), action)
+
+    def _log_prob_of_inputs(self, inputs: th.Tensor, action: th.Tensor) -> th.Tensor:
+        mean, log_std = self._mean_log_std_of_inputs(inputs)
+        return th.distributions.Normal(mean, log_std.exp()).log_prob(self._to_unit(action)).sum(dim=-1)
 
     def forward(self, obs: th.Tensor, deterministic: bool = True) -> th.Tensor:
         if deterministic:
@@ -707,9 +711,8 @@ class ActorPolicy(BasePolicy):
             total = 0.0
             for start in range(0, len(obs), batch_size):
                 rows = order[start : start + batch_size]
-                # log_prob's arithmetic on inputs computed once: the features are not recomputed every epoch.
-                mean, log_std = self._mean_log_std_of_inputs(inputs[rows])
-                loss = -th.distributions.Normal(mean, log_std.exp()).log_prob(self._to_unit(act[rows])).sum(dim=-1).mean()
+                # On the inputs computed once above: the features are not recomputed every epoch.
+                loss = -self._log_prob_of_inputs(inputs[rows], act[rows]).mean()
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 self.optimizer.step()
