@@ -94,9 +94,10 @@ def run(
 
     row: dict[str, Any] = dict(env_id=env_id, seed=seed, states=states, planner=planner, random=base)
     row["actor_loaded"] = actor_return()
-    row["refit_from"] = "fresh" if fresh_actor or actor_features else "loaded"
+    fresh = fresh_actor or actor_features is not None  # the loaded actor has no input layer for the features
+    row["refit_from"] = "fresh" if fresh else "loaded"
     row["actor_features"] = actor_features or ""
-    if fresh_actor or actor_features:
+    if fresh:
         params = {**model.actor._get_constructor_parameters(), "obs_features": actor_features}
         model.policy.actor = ActorPolicy(**params).to(model.device)
     epochs = model.actor_epochs

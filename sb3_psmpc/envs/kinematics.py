@@ -10,6 +10,7 @@ Observation layout (17 numbers): ``[goal xyz (3), joint angles (7), joint veloci
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import numpy as np
@@ -34,27 +35,28 @@ _GOAL = slice(0, 3)
 _QPOS = slice(3, 3 + ARM_N_JOINTS)
 
 
-# Per (dtype, device): the joints' constant Rodrigues terms, stacked, so that one batched expression gives all seven
-# rotations. Built once: creating these small tensors on every call cost more than the kinematics of one state.
-_FK_CONSTANTS: dict[tuple[torch.dtype, torch.device], tuple[torch.Tensor, ...]] = {}
-
-
+# Cached per (dtype, device): creating these small tensors on every call cost more than the kinematics of one state.
+@functools.cache
 def _fk_constants(dtype: torch.dtype, device: torch.device) -> tuple[torch.Tensor, ...]:
     """``K`` and ``K^2`` of each joint axis (Rodrigues: ``R(q) = I + sin(q) K + (1 - cos(q)) K^2`` for a unit axis),
-    shape (7, 3, 3) each, the joint offsets (7, 3, 1), the base position (3,) and the fingertip offset (3, 1)."""
-    key = (dtype, device)
-    if key not in _FK_CONSTANTS:
-        skews = []
-        for joint in ARM_JOINTS:
-            x, y, z = joint.axis
-            skews.append([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-        skew = torch.tensor(skews, dtype=torch.float64)
-        offsets = torch.tensor([joint.offset for joint in ARM_JOINTS], dtype=torch.float64)[..., None]
-        base_pos = torch.tensor(ARM_BASE_POS, dtype=torch.float64)
-        end_offset = torch.tensor(ARM_END_EFFECTOR_OFFSET, dtype=torch.float64)[:, None]
-        constants = (skew, skew @ skew, offsets, base_pos, end_offset)
-        _FK_CONSTANTS[key] = tuple(c.to(dtype=dtype, device=device) for c in constants)
-    return _FK_CONSTANTS[key]
+    shape (7, 3, 3) each, stacked so that one batched expression gives all seven rotations; the joint offsets
+    (7, 3, 1), the base position (3,) and the fingertip offset (3, 1)."""
+    skews = []
+    for joint in ARM_JOINTS:
+        x, y, z = joint.axis
+        skews.append([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    skew = torch.tensor(skews, dtype=torch.float64)
+    offsets = torch.tensor([joint.offset for joint in ARM_JOINTS], dtype=torch.float64)[..., None]
+    base_pos = torch.tensor(ARM_BASE_POS, dtype=torch.float64)
+    end_offset = torch.tensor(ARM_END_EFFECTOR_OFFSET, dtype=torch.float64)[:, None]
+    constants = (skew, skew @ skew, offsets, base_pos, end_offset)
+    return tuple(c.to(dtype=dtype, device=device) for c in constants)
+
+
+@functools.cache
+def _fk_constants_numpy() -> tuple[np.ndarray, ...]:
+    """:func:`_fk_constants` in float64 NumPy, and the identity."""
+    return (*(c.numpy() for c in _fk_constants(torch.float64, torch.device("cpu"))), np.eye(3))
 
 
 def arm_end_effector(joint_angles: torch.Tensor) -> torch.Tensor:
@@ -86,9 +88,6 @@ def _chain(rotations: Any, offsets: Any, pos: Any, end_offset: Any) -> Any:
     return pos + (rot @ end_offset)[..., 0]
 
 
-_FK_CONSTANTS_NUMPY: list[np.ndarray] = []  # the float64 constants as NumPy arrays, and I
-
-
 def arm_end_effector_numpy(joint_angles: np.ndarray) -> np.ndarray:
     """:func:`arm_end_effector` in NumPy (float64), for single observations: an actor acting on one state at a time
     pays torch's per-operation overhead on every one of the ~25 small operations (NumPy's is ~10x smaller).
@@ -99,10 +98,7 @@ def arm_end_effector_numpy(joint_angles: np.ndarray) -> np.ndarray:
     q = np.asarray(joint_angles, dtype=np.float64)
     if q.shape[-1] != ARM_N_JOINTS:
         raise ValueError(f"expected joint angles of shape (..., {ARM_N_JOINTS}), got {q.shape}")
-    if not _FK_CONSTANTS_NUMPY:
-        _FK_CONSTANTS_NUMPY.extend(c.numpy() for c in _fk_constants(torch.float64, torch.device("cpu")))
-        _FK_CONSTANTS_NUMPY.append(np.eye(3))
-    skew, skew_sq, offsets, base_pos, end_offset, eye = _FK_CONSTANTS_NUMPY
+    skew, skew_sq, offsets, base_pos, end_offset, eye = _fk_constants_numpy()
     rotations = eye + np.sin(q)[..., None, None] * skew + (1.0 - np.cos(q))[..., None, None] * skew_sq
     return _chain(rotations, offsets, np.broadcast_to(base_pos, (*q.shape[:-1], 3)), end_offset)
 
