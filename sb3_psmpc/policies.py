@@ -10,6 +10,7 @@ reset where ``episode_start`` is true, so ``evaluate_policy`` works unchanged.
 from __future__ import annotations
 
 import hashlib
+import pickle
 import time
 from collections.abc import Callable
 from typing import Any
@@ -559,6 +560,18 @@ class ActorPolicy(BasePolicy):
             obs_features=self.obs_features,
         )
         return data
+
+    def save(self, path: str) -> None:
+        """SB3's ``save``; refuses, before writing anything, ``obs_features`` that pickle cannot store by reference."""
+        if callable(self.obs_features):
+            try:
+                pickle.dumps(self.obs_features)
+            except (pickle.PicklingError, AttributeError, TypeError) as error:
+                raise ValueError(
+                    f"obs_features={self.obs_features!r} cannot be saved with the actor ({error}): register it with "
+                    "sb3_psmpc.rewards.register_actor_features and pass its name, or use a module-level function"
+                ) from error
+        super().save(path)
 
     def _feature_dim(self, obs_dim: int) -> int:
         if self._features_fn is None:

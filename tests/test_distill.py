@@ -111,11 +111,15 @@ def test_actor_features_let_a_linear_actor_fit_what_the_observation_alone_cannot
     np.testing.assert_array_equal(loaded.predict(states, deterministic=True)[0], actor.predict(states, deterministic=True)[0])
 
 
-def test_actor_features_are_named_or_refused_clearly() -> None:
+def test_actor_features_are_named_or_refused_clearly(tmp_path) -> None:
     with pytest.raises(ValueError, match="Unknown obs_features name 'no_such_features'"):
         ActorPolicy(OBS, ACT, obs_features="no_such_features")
     with pytest.raises(ValueError, match=r"obs_features must map \(N, 3\) observations to \(N, k\) features"):
         ActorPolicy(OBS, ACT, obs_features=lambda obs: obs.sum(dim=1))  # (N,), not (N, k)
+    unsaveable = ActorPolicy(OBS, ACT, obs_features=lambda obs: obs[:, :1])  # works, but pickle cannot store it
+    with pytest.raises(ValueError, match="cannot be saved with the actor.*register_actor_features"):
+        unsaveable.save(str(tmp_path / "actor.pt"))
+    assert not (tmp_path / "actor.pt").exists()
     arm = gym.make("sb3_psmpc/Arm7DoFReach-v0")
     actor = ActorPolicy(arm.observation_space, arm.action_space, net_arch=[32], obs_features="arm_fingertip_to_goal")
     assert actor.obs_mean.shape == (17 + 3,)
