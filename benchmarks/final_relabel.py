@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from distill import BUDGETS, fraction_from_random, random_return, refit_again  # noqa: E402
+from distill import BUDGETS, fraction_from_random, latency_of, random_return, refit_again  # noqa: E402
 
 
 def run(
@@ -62,6 +62,7 @@ def run(
     refit(model.replay_buffer.label_chunks[-1], "kept")
     actor_after_kept = float(np.mean(seeded_evaluation(model.actor, eval_env, seed, n_eval)))
     base = random_return(env_id, n_eval, seed)
+    actor_s, planner_s = latency_of(model, env_id)  # issue #3's ratio, in the same run
     row = dict(
         env_id=env_id,
         seed=seed,
@@ -77,6 +78,9 @@ def run(
         fraction_after_kept=fraction_from_random(actor_after_kept, planner, base),
         train_s=train_s,
         relabel_s=relabel_s,
+        actor_s=actor_s,
+        planner_s=planner_s,
+        planner_over_actor=planner_s / actor_s,
     )
     print(json.dumps(row), flush=True)
     return row
@@ -111,14 +115,14 @@ def main(argv: list[str] | None = None) -> None:
         writer.writerows(rows)
     print(
         "| seed | planner | actor before | after (final labels) | after (kept labels) | random | fraction before | "
-        "final | kept | train s | relabel s |"
+        "final | kept | train s | relabel s | planner / actor latency |"
     )
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for r in rows:
         print(
             f"| {r['seed']} | {r['planner']:.1f} | {r['actor_before']:.1f} | {r['actor_after']:.1f} | "
             f"{r['actor_after_kept']:.1f} | {r['random']:.1f} | {r['fraction_before']:.2f} | {r['fraction_after']:.2f} | "
-            f"{r['fraction_after_kept']:.2f} | {r['train_s']:.0f} | {r['relabel_s']:.0f} |"
+            f"{r['fraction_after_kept']:.2f} | {r['train_s']:.0f} | {r['relabel_s']:.0f} | {r['planner_over_actor']:.0f}x |"
         )
 
 
