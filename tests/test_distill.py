@@ -12,6 +12,7 @@ from conftest import TINY
 from gymnasium import spaces
 from stable_baselines3.common.evaluation import evaluate_policy
 
+import sb3_psmpc.envs  # noqa: F401  (registers the arm env that some tests make)
 from sb3_psmpc import PSMPC
 from sb3_psmpc.buffers import TransitionBuffer
 from sb3_psmpc.policies import ActorPolicy
@@ -367,7 +368,7 @@ def test_label_warm_start_survives_save_and_load(tiny_kwargs, tmp_path) -> None:
     assert PSMPC.load(tmp_path / "m.zip").label_warm_start == "actor"
 
 
-def test_onnx_export_matches_torch(distilled, tmp_path) -> None:
+def _onnx_example():
     import importlib.util
     import pathlib
 
@@ -376,7 +377,23 @@ def test_onnx_export_matches_torch(distilled, tmp_path) -> None:
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    assert module.export_onnx(distilled.actor, str(tmp_path / "actor.onnx")) < 1e-5
+    return module
+
+
+def test_onnx_export_matches_torch(distilled, tmp_path) -> None:
+    assert _onnx_example().export_onnx(distilled.actor, str(tmp_path / "actor.onnx")) < 1e-5
+
+
+def test_onnx_export_of_an_actor_with_obs_features_carries_the_features(tmp_path) -> None:
+    import onnx
+
+    arm = gym.make("sb3_psmpc/Arm7DoFReach-v0")
+    actor = ActorPolicy(arm.observation_space, arm.action_space, net_arch=[32], obs_features="arm_fingertip_to_goal")
+    states = np.stack([arm.reset(seed=seed)[0] for seed in range(40)]).astype(np.float32)
+    actor.fit(states, np.tanh(states[:, 3:10]), epochs=2)
+    assert _onnx_example().export_onnx(actor, str(tmp_path / "actor.onnx")) < 1e-5
+    # The forward kinematics is in the graph (the joints' cosines), not a constant folded from the example input.
+    assert {"Cos", "Sin"} <= {node.op_type for node in onnx.load(str(tmp_path / "actor.onnx")).graph.node}
 
 
 def test_actor_eval_callback_logs_actor_return(tmp_path) -> None:
