@@ -268,6 +268,8 @@ class MPCPolicy(BasePolicy):
         if episode_start is None:
             return mean, members, elites
         starts = np.asarray(episode_start, dtype=bool).reshape(-1)
+        if len(starts) != len(mean):
+            raise ValueError(f"episode_start has {len(starts)} entries but the plan state is for {len(mean)} envs")
         if starts.any():
             fresh_mean = self.initial_state(int(starts.sum()))[0]
             mean[starts] = fresh_mean
@@ -445,6 +447,11 @@ class MPCPolicy(BasePolicy):
                 labels[i][t] = action[row]
         self.plan_seconds, self.plan_calls = plan_stats
         return labels
+
+    def forward(self, obs: th.Tensor, deterministic: bool = False) -> th.Tensor:
+        """``policy(obs)`` as for other SB3 policies: one planned action per row of raw observations, each planned
+        afresh (no warm start; :meth:`predict` carries it)."""
+        return self._predict(obs, deterministic)
 
     def _predict(self, observation: th.Tensor | dict[str, th.Tensor], deterministic: bool = False) -> th.Tensor:
         assert isinstance(observation, th.Tensor)
@@ -636,6 +643,8 @@ class ActorPolicy(BasePolicy):
         spends ~10x the MLP's own time on tensor conversion and checks for one observation. The weights are
         copied to NumPy once and again only after they change (``fit``, ``load_state_dict``).
         """
+        if isinstance(observation, np.ndarray) and not np.isfinite(observation).all():
+            raise ValueError(f"The observation given to the actor holds NaN or inf: {observation}")
         obs_shape = self.observation_space.shape
         if (
             deterministic

@@ -26,7 +26,7 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.preprocessing import is_image_space
 from stable_baselines3.common.save_util import load_from_pkl, load_from_zip_file, save_to_pkl
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
-from stable_baselines3.common.utils import safe_mean
+from stable_baselines3.common.utils import is_vectorized_observation, safe_mean
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_psmpc.buffers import LabelChunk, TransitionBuffer, Transitions
@@ -286,6 +286,8 @@ class PSMPC(BaseAlgorithm):
             ("population_size", population_size),
             ("cem_iterations", cem_iterations),
             ("num_particles", num_particles),
+            ("batch_size", batch_size),
+            ("model_epochs", model_epochs),
         ):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise ValueError(f"{name} must be an int >= 1, got {value!r}")
@@ -357,6 +359,9 @@ class PSMPC(BaseAlgorithm):
         self._actor_fits = 0
         self.env_id = env_id
         self._n_updates = 0
+        # The known reward is checked against the env's own rewards at the first refit on each env the model is
+        # given (constructor, load(env=...), set_env): a wrapper may change what the planner must optimise.
+        self._check_reward_at_fit = True
         self._episodes_since_fit = 0
         self._plan_state: PlanState | None = None
         self._note_obs_normalization()
@@ -441,9 +446,19 @@ class PSMPC(BaseAlgorithm):
             obs = rng.standard_normal((4, *self.observation_space.shape)).astype(np.float32)
             actions = rng.uniform(self.action_space.low, self.action_space.high, (4, *self.action_space.shape))
             _fit_filter_mask(fit_filter, obs, actions.astype(np.float32), obs.copy())
-        self.replay_buffer = TransitionBuffer(
-            self.buffer_size, self.observation_space, self.action_space, device="cpu", n_envs=self.n_envs
-        )
+        saved_buffer = getattr(self, "replay_buffer", None)  # in the file only after save(include=["replay_buffer"])
+        if saved_buffer is not None:
+            mismatched = self._buffer_mismatch(saved_buffer)
+            if mismatched:
+                raise ValueError(
+                    f"The replay buffer saved in this model's file does not fit the env it is loaded with: it has "
+                    f"{', '.join(mismatched)}. Load it with an env like the one it was saved with, or save without "
+                    "include=['replay_buffer']"
+                )
+        else:
+            self.replay_buffer = TransitionBuffer(
+                self.buffer_size, self.observation_space, self.action_space, device="cpu", n_envs=self.n_envs
+            )
         policy_kwargs = dict(
             ensemble_size=self.ensemble_size,
             learn_reward=learn_reward,
@@ -631,8 +646,10 @@ class PSMPC(BaseAlgorithm):
         # As SAC does every step: a learning-rate schedule is read at the progress of the refit that uses it.
         self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
         callback.update_locals(locals())
-        if not callback.on_step():
-            return False
+        # Called before the transition is stored (as SAC does); when it stops learn the transition is still stored
+        # and the last observation moved on, so that a resumed learn neither loses it nor stores a transition from
+        # a stale observation to the env's next state.
+        keep_going = callback.on_step()
         self._update_info_buffer(infos, dones)
 
         if self._vec_normalize_env is not None:
@@ -686,13 +703,14 @@ class PSMPC(BaseAlgorithm):
             self._episodes_since_fit += n_done
             if log_interval is not None and self._episode_num % log_interval < n_done:
                 self._dump_logs()
-        return True
+        return keep_going
 
     def train(self) -> None:
         """Refit the ensemble on every stored transition and log the fit."""
         data = self.replay_buffer.all_transitions()
-        if self._n_updates == 0:
+        if getattr(self, "_check_reward_at_fit", self._n_updates == 0):  # older save files lack the flag
             self._check_known_reward(data)
+            self._check_reward_at_fit = False
         n_stored = len(data.obs)
         data = self._fitted_transitions(data)
         self.policy.set_training_mode(True)
@@ -918,6 +936,8 @@ class PSMPC(BaseAlgorithm):
         if isinstance(observation, dict) and self._goal_layout is not None:
             observation = self._flatten_goal_obs(observation)
         if self._vec_normalize_env is not None:
+            # Checked first: un-normalising broadcasts, and would stretch a wrong-shaped observation to a valid one.
+            is_vectorized_observation(np.asarray(observation), self.observation_space)
             observation = cast(np.ndarray, self._vec_normalize_env.unnormalize_obs(np.asarray(observation)))
         elif self.env is None and self._env_normalizes_obs:
             raise ValueError(
@@ -1017,13 +1037,11 @@ class PSMPC(BaseAlgorithm):
         ``CheckpointCallback(save_replay_buffer=True)``)."""
         save_to_pkl(path, self.replay_buffer, self.verbose)
 
-    def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
-        """SB3's ``load_replay_buffer``; ``truncate_last_traj`` is taken for its signature and has nothing to do
-        here (it only concerns HER's episode buffer: this one stores whole transitions)."""
-        buffer = load_from_pkl(path, self.verbose)
+    def _buffer_mismatch(self, buffer: Any) -> list[str]:
+        """What keeps ``buffer`` from being this model's replay buffer (nothing: an empty list)."""
         if not isinstance(buffer, TransitionBuffer):
-            raise ValueError(f"{path} does not hold a TransitionBuffer (got {type(buffer).__name__})")
-        mismatched = [
+            return [f"type {type(buffer).__name__}, not a TransitionBuffer"]
+        return [
             f"{what} {theirs} (this model: {ours})"
             for what, theirs, ours in (
                 ("observation space", buffer.observation_space, self.observation_space),
@@ -1032,6 +1050,12 @@ class PSMPC(BaseAlgorithm):
             )
             if theirs != ours
         ]
+
+    def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
+        """SB3's ``load_replay_buffer``; ``truncate_last_traj`` is taken for its signature and has nothing to do
+        here (it only concerns HER's episode buffer: this one stores whole transitions)."""
+        buffer = load_from_pkl(path, self.verbose)
+        mismatched = self._buffer_mismatch(buffer)
         if mismatched:
             # Caught now: the first refit would fail on a reshape, or fit a model of another env.
             raise ValueError(f"The replay buffer in {path} does not fit this model: it has {', '.join(mismatched)}")
@@ -1103,6 +1127,7 @@ class PSMPC(BaseAlgorithm):
         model = super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
         if env is not None:
             model._note_obs_normalization()  # the env given, not the saved flag of the env it was trained with
+            model._check_reward_at_fit = True
         if goal_env is not None and model._goal_reward_fn is not None:
             model._goal_reward_fn.use_env(goal_env)  # the env at hand, not one made again from the saved spec
         return model
@@ -1115,6 +1140,7 @@ class PSMPC(BaseAlgorithm):
             env = FlattenObservation(env)
         super().set_env(env, force_reset)
         self._note_obs_normalization()
+        self._check_reward_at_fit = True
 
     def _note_obs_normalization(self) -> None:
         # Saved with the model: after a load without an env, predict can tell that its input would be normalised

@@ -157,6 +157,37 @@ def test_wrong_observation_shape_in_predict(tiny_kwargs) -> None:
             model.predict(bad, deterministic=True)
 
 
+def test_wrong_observation_shape_under_vecnormalize_is_refused_before_it_is_broadcast(tiny_kwargs) -> None:
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    model = PSMPC("MlpPolicy", VecNormalize(make_vec_env("Pendulum-v1", n_envs=1, seed=0)), seed=0, **tiny_kwargs)
+    # Un-normalising broadcasts (1,) and (3, 1) to valid shapes: they must be refused first.
+    for bad in (np.zeros(1, np.float32), np.zeros((3, 1), np.float32), np.zeros(4, np.float32)):
+        with pytest.raises(ValueError, match="Unexpected observation shape"):
+            model.predict(bad, deterministic=True)
+
+
+def test_nan_observation_to_the_actor_is_refused(tiny_kwargs) -> None:
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, distill=True, **tiny_kwargs)
+    model.act_with = "actor"
+    assert model.actor is not None
+    nan_obs = np.array([np.nan, 0.0, 0.0], np.float32)
+    for deterministic in (True, False):
+        with pytest.raises(ValueError, match="holds NaN or inf"):
+            model.predict(nan_obs, deterministic=deterministic)
+        with pytest.raises(ValueError, match="holds NaN or inf"):
+            model.actor.predict(nan_obs[None], deterministic=deterministic)
+
+
+def test_episode_start_of_the_wrong_length_is_named(tiny_kwargs) -> None:
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, **tiny_kwargs)
+    obs = np.zeros((1, 3), np.float32)
+    _, state = model.predict(obs, deterministic=True)
+    with pytest.raises(ValueError, match="episode_start has 3 entries but the plan state is for 1 envs"):
+        model.predict(obs, state=state, episode_start=np.zeros(3, dtype=bool), deterministic=True)
+
+
 def test_train_freq_and_learning_starts_are_checked() -> None:
     with pytest.raises(ValueError, match="train_freq"):
         PSMPC("MlpPolicy", "Pendulum-v1", train_freq=(1, "episode"))  # type: ignore[arg-type]  # SAC's form, refused
@@ -265,8 +296,10 @@ def test_multidimensional_action_box_is_refused_at_construction() -> None:
         PSMPC("MlpPolicy", env, reward_fn=point_reward)
 
 
-@pytest.mark.parametrize("name", ["horizon", "cem_iterations", "population_size", "num_particles", "ensemble_size"])
-def test_planner_sizes_below_one_are_refused(name: str) -> None:
+@pytest.mark.parametrize(
+    "name", ["horizon", "cem_iterations", "population_size", "num_particles", "ensemble_size", "batch_size", "model_epochs"]
+)
+def test_sizes_below_one_are_refused(name: str) -> None:
     with pytest.raises(ValueError, match=f"{name} must be an int >= 1, got 0"):
         too_small: dict[str, Any] = {name: 0}
         PSMPC("MlpPolicy", "Pendulum-v1", **too_small)

@@ -178,6 +178,65 @@ def test_on_step_false_stops_training(tiny_kwargs) -> None:
     assert hooks.calls["training_end"] == 1
 
 
+def test_a_learn_stopped_by_a_callback_keeps_its_last_transition_and_resumes_from_the_env_state(tiny_kwargs) -> None:
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, **tiny_kwargs)
+    model.learn(1000, callback=HookRecorder(stop_at=120))
+    assert model.replay_buffer.size() == 120  # the step the callback stopped at is stored, not lost
+    model.learn(30, reset_num_timesteps=False)
+    data = model.replay_buffer.all_transitions()
+    assert len(data.obs) == 150  # within the first Pendulum episode (200 steps)
+    # Each transition starts where the last one ended: resuming did not store one from a stale observation.
+    np.testing.assert_array_equal(data.obs[1:], data.next_obs[:-1])
+
+
+def test_the_reward_check_runs_again_on_an_env_given_by_load_or_set_env(tiny_kwargs, tmp_path) -> None:
+    import warnings
+
+    from gymnasium.wrappers import TransformReward
+
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, **tiny_kwargs)
+    model.learn(60)
+    model.save(tmp_path / "m.zip")
+
+    def scaled() -> gym.Env:
+        return TransformReward(gym.make("Pendulum-v1"), lambda r: 0.1 * float(r))
+
+    # A loaded model refits at the end of each episode (train_freq=1): 200 Pendulum steps reach the first one.
+    with pytest.warns(UserWarning, match="does not reproduce the rewards"):
+        PSMPC.load(tmp_path / "m.zip", env=scaled()).learn(200, reset_num_timesteps=False)
+    loaded = PSMPC.load(tmp_path / "m.zip")
+    loaded.set_env(scaled())
+    with pytest.warns(UserWarning, match="does not reproduce the rewards"):
+        loaded.learn(200, reset_num_timesteps=False)
+    with warnings.catch_warnings():  # the env the model was trained on: no warning
+        warnings.filterwarnings("error", message=".*does not reproduce the rewards.*")
+        PSMPC.load(tmp_path / "m.zip", env="Pendulum-v1").learn(200, reset_num_timesteps=False)
+
+
+def test_a_replay_buffer_saved_in_the_model_file_is_loaded_with_it(tiny_kwargs, tmp_path) -> None:
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, **tiny_kwargs)
+    model.learn(80)
+    model.save(tmp_path / "m.zip", include=["replay_buffer"])  # as SAC offers
+    loaded = PSMPC.load(tmp_path / "m.zip", env="Pendulum-v1")
+    for saved, restored in zip(model.replay_buffer.all_transitions(), loaded.replay_buffer.all_transitions()):
+        np.testing.assert_array_equal(restored, saved)
+    assert loaded.replay_buffer.size() == 80
+    with pytest.raises(ValueError, match="replay buffer saved in this model's file.*n_envs 1"):
+        PSMPC.load(tmp_path / "m.zip", env=make_vec_env("Pendulum-v1", n_envs=2))
+    model.save(tmp_path / "plain.zip")  # the default: no buffer in the file, an empty one on load
+    assert PSMPC.load(tmp_path / "plain.zip").replay_buffer.size() == 0
+
+
+def test_the_mpc_policy_can_be_called_like_other_sb3_policies(tiny_kwargs) -> None:
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, **tiny_kwargs)
+    model.learn(60)
+    obs = th.tensor([[1.0, 0.0, 0.0], [0.0, 1.0, -2.0]])
+    with th.no_grad():
+        actions = model.policy(obs, deterministic=True)
+    assert actions.shape == (2, 1) and bool((actions.abs() <= 2.0).all())
+    np.testing.assert_allclose(actions.numpy(), model.policy.predict(obs.numpy(), deterministic=True)[0], atol=1e-6)
+
+
 def test_learn_mujoco_env_and_sb3_tools(tiny_kwargs, tmp_path) -> None:
     env = make_vec_env("InvertedPendulum-v5", n_envs=1, seed=0)
     eval_env = make_vec_env("InvertedPendulum-v5", n_envs=1, seed=1)
