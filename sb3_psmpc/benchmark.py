@@ -591,6 +591,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         sp.add_argument("--json", default=None, help="write the results here")
         sp.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
+    at_least = {"threads": 1, "repeats": 1, "warmup": 0, "transitions": 2, "epochs": 1}
+    for name, least in at_least.items():
+        value = getattr(args, name, None)
+        if value is not None and value < least:
+            parser.error(f"--{name} must be >= {least}, got {value}")
+    if any(n < 1 for n in getattr(args, "n_envs", None) or []):
+        parser.error(f"--n-envs must be >= 1, got {args.n_envs}")
     if args.threads is not None:
         th.set_num_threads(args.threads)
     meta = {

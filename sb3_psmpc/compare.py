@@ -403,7 +403,9 @@ def plot(rows: Sequence[EvalRow], path: str) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="python -m sb3_psmpc.compare", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--algos", nargs="+", default=["psmpc", "mpc", "sac"], choices=ALGOS)
     parser.add_argument("--envs", nargs="+", default=["Pendulum-v1"])
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
@@ -416,6 +418,14 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--log-dir", default=None, help="TensorBoard logs and saved models go here")
     parser.add_argument("--ray-address", default=None, help='run the jobs on a Ray cluster ("local" starts one here)')
     args = parser.parse_args(argv)
+    for name in ("budget", "eval_freq"):
+        if getattr(args, name) is not None and getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1 env step, got {getattr(args, name)}")
+    for name in ("n_eval_episodes", "workers"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if not isinstance(args.overrides, dict):
+        parser.error(f"--overrides must be a JSON object of keyword arguments, got {args.overrides!r}")
 
     from sb3_psmpc import load_hyperparams
 
@@ -443,6 +453,9 @@ def main(argv: Sequence[str] | None = None) -> None:
                     )
                 )
     os.makedirs(args.out, exist_ok=True)
+    progress = os.path.join(args.out, "progress.csv")
+    if os.path.exists(progress):  # this sweep's evaluations only, as results.csv (rewritten) holds
+        os.remove(progress)
     rows = run_many(specs, args.workers, csv_path=os.path.join(args.out, "results.csv"), ray_address=args.ray_address)
     table = summarize(rows)
     with open(os.path.join(args.out, "summary.md"), "w") as f:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import pickle
 import time
+import zipfile
 from collections.abc import Callable
 from typing import Any
 
@@ -579,6 +580,26 @@ class ActorPolicy(BasePolicy):
                     "sb3_psmpc.rewards.register_actor_features and pass its name, or use a module-level function"
                 ) from error
         super().save(path)
+
+    @classmethod
+    def load(cls, path: str, device: th.device | str = "auto") -> ActorPolicy:  # type: ignore[override]
+        """SB3's ``load``; a model file (``PSMPC.save``) or a broken file is named as such, not a bare torch error."""
+        try:
+            return super().load(path, device)  # type: ignore[return-value]
+        except (RuntimeError, pickle.UnpicklingError, EOFError, KeyError, zipfile.BadZipFile) as error:
+            try:
+                with zipfile.ZipFile(path) as archive:
+                    is_model_file = "data" in archive.namelist() and "policy.pth" in archive.namelist()
+            except (zipfile.BadZipFile, OSError):
+                is_model_file = False
+            if is_model_file:
+                raise ValueError(
+                    f"{path!r} is a model file (PSMPC.save), not an actor: load the model with PSMPC.load(path) and "
+                    "use model.actor, or write the actor alone with model.export_actor"
+                ) from error
+            raise ValueError(
+                f"Could not load an ActorPolicy from {path!r}: the file is truncated or corrupt ({error})"
+            ) from error
 
     def _feature_dim(self, obs_dim: int) -> int:
         if self._features_fn is None:

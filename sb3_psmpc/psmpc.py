@@ -325,6 +325,22 @@ class PSMPC(BaseAlgorithm):
         self.planning_dtype = planning_dtype
         if relabel not in RELABEL_MODES:
             raise ValueError(f"relabel must be one of {RELABEL_MODES}, got {relabel!r}")
+        for name, value, least in (
+            ("actor_episodes_per_iter", actor_episodes_per_iter, 0),
+            ("actor_epochs", actor_epochs, 1),
+            ("actor_batch_size", actor_batch_size, 1),
+            ("label_states_per_iter", label_states_per_iter, 0),
+            ("label_max_age", 1 if label_max_age is None else label_max_age, 1),
+        ):
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
+                raise ValueError(f"{name} must be an int >= {least}, got {value!r}")
+        if not (isinstance(actor_learning_rate, (int, float)) and actor_learning_rate > 0):
+            raise ValueError(f"actor_learning_rate must be a number > 0, got {actor_learning_rate!r}")
+        if distill and label_states_per_iter == 0 and not relabel.startswith("executed"):
+            raise ValueError(
+                f"label_states_per_iter=0 with relabel={relabel!r} gives the actor no labels: label some states, or "
+                "use relabel='executed' (the planner's executed actions)"
+            )
         self.distill = distill
         self.actor_episodes_per_iter = actor_episodes_per_iter
         self.actor_epochs = actor_epochs
@@ -332,8 +348,6 @@ class PSMPC(BaseAlgorithm):
         self.actor_learning_rate = actor_learning_rate
         self.label_states_per_iter = label_states_per_iter
         self.relabel = relabel
-        if label_max_age is not None and label_max_age < 1:
-            raise ValueError(f"label_max_age must be >= 1 (actor fits) or None (keep every label), got {label_max_age}")
         self.label_max_age = label_max_age
         if label_from not in LABEL_SOURCES:
             raise ValueError(f"label_from must be one of {LABEL_SOURCES}, got {label_from!r}")
@@ -357,6 +371,7 @@ class PSMPC(BaseAlgorithm):
         # D' (labelled states, in chunks tagged by the actor fit they were made before) and the DAgger states of
         # label_from="actor" live in the replay buffer; this counts the actor's fits, the chunks' clock.
         self._actor_fits = 0
+        self._newest_labels_are_final = False  # set by _add_labels: refit_actor("final") needs the final planner's
         self.env_id = env_id
         self._n_updates = 0
         # The known reward is checked against the env's own rewards at the first refit on each env the model is
@@ -831,6 +846,9 @@ class PSMPC(BaseAlgorithm):
         assert self.policy.actor is not None
         states = np.concatenate([c.states for c in chunks])
         labels = np.concatenate([c.labels for c in chunks])
+        # The loaded optimiser state carries the rate it was saved with; load(actor_learning_rate=...) must win.
+        for group in self.policy.actor.optimizer.param_groups:
+            group["lr"] = self.actor_learning_rate
         return self.policy.actor.fit(states, labels, self.actor_epochs, self.actor_batch_size), len(states)
 
     def relabel_with_final_planner(self, max_states: int, fit_on: str | None = None) -> float:
@@ -862,7 +880,7 @@ class PSMPC(BaseAlgorithm):
             )
         states = np.concatenate(episodes)
         labels = np.concatenate(self.policy.label_episodes(episodes))
-        self._add_labels(states, labels)
+        self._add_labels(states, labels, final=True)
         nll = self.refit_actor(fit_on)
         self.logger.record("time/final_relabel_s", time.perf_counter() - began)
         return nll
@@ -880,7 +898,16 @@ class PSMPC(BaseAlgorithm):
         if fit_on not in FINAL_RELABEL_FITS:
             raise ValueError(f"fit_on must be one of {FINAL_RELABEL_FITS}, got {fit_on!r}")
         if not self.replay_buffer.label_chunks:
-            raise ValueError("refit_actor fits on the labels of D', and it holds none: call learn() first")
+            raise ValueError(
+                "refit_actor fits on the labels of D', and it holds none: call learn() first (after load(), "
+                "load_replay_buffer(): the labels are kept in the replay buffer file)"
+            )
+        if fit_on == "final" and not getattr(self, "_newest_labels_are_final", True):
+            raise ValueError(
+                "refit_actor('final') fits on the final planner's labels, and the newest labels of D' are not theirs "
+                "(they are one iteration's, or one executed step's): call relabel_with_final_planner() first, or "
+                "refit_actor('kept')"
+            )
         self._drop_aged_labels()
         chunks = self.replay_buffer.label_chunks
         nll, n_states = self._fit_actor_on(chunks[-1:] if fit_on == "final" else chunks)
@@ -898,8 +925,9 @@ class PSMPC(BaseAlgorithm):
             return visited[rng.choice(len(visited), size=n_states, replace=False)]
         return np.concatenate([visited, self.replay_buffer.sample_states(n_states - len(visited), rng)])
 
-    def _add_labels(self, states: np.ndarray, labels: np.ndarray) -> None:
+    def _add_labels(self, states: np.ndarray, labels: np.ndarray, final: bool = False) -> None:
         self.replay_buffer.label_chunks.append(LabelChunk(self._actor_fits, states, labels))
+        self._newest_labels_are_final = final  # what refit_actor("final") may fit on
 
     @property
     def actor(self) -> ActorPolicy | None:
@@ -1092,6 +1120,7 @@ class PSMPC(BaseAlgorithm):
             except (FileNotFoundError, IsADirectoryError, PermissionError):
                 raise  # the path is wrong, not the file
             except (zipfile.BadZipFile, EOFError, RuntimeError, KeyError, ValueError, OSError) as error:
+                cls._refuse_a_policy_file(path, rewind)
                 raise ValueError(
                     f"Could not load a {cls.__name__} model from {path!r}: the file is truncated or corrupt ({error})"
                 ) from error
@@ -1118,19 +1147,40 @@ class PSMPC(BaseAlgorithm):
         expected = [*cls._SAVED_STATE_DICTS, *(["policy.actor.optimizer"] if (data or {}).get("distill") else [])]
         missing += [name for name in expected if name not in params]
         if missing:
+            cls._refuse_a_policy_file(path, rewind)
             raise ValueError(
                 f"Could not load a {cls.__name__} model from {path!r}: the file is truncated or corrupt "
                 f"(missing from the file: {missing})"
             )
         if rewind is not None:
             cast(io.IOBase, path).seek(rewind)
+        act_with = kwargs.pop("act_with", None)  # a property: SB3 would write it into __dict__, unread
         model = super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
+        if act_with is not None:
+            model.act_with = act_with
         if env is not None:
             model._note_obs_normalization()  # the env given, not the saved flag of the env it was trained with
             model._check_reward_at_fit = True
         if goal_env is not None and model._goal_reward_fn is not None:
             model._goal_reward_fn.use_env(goal_env)  # the env at hand, not one made again from the saved spec
         return model
+
+    @classmethod
+    def _refuse_a_policy_file(cls, path: str | pathlib.Path | io.BufferedIOBase, rewind: int | None) -> None:
+        """Raise a clear error when ``path`` is a policy file (``ActorPolicy.save``, ``export_actor``): torch's own
+        archive format, which is a zip too, but without a model's ``data``."""
+        try:
+            if rewind is not None:
+                cast(io.IOBase, path).seek(rewind)
+            with zipfile.ZipFile(path) as archive:  # type: ignore[arg-type]
+                names = archive.namelist()
+        except (zipfile.BadZipFile, OSError, ValueError):
+            return
+        if "data" not in names and any(name.endswith("/data.pkl") for name in names):
+            raise ValueError(
+                f"{path!r} holds a single policy saved by torch (an exported actor: ActorPolicy.save or "
+                f"export_actor), not a {cls.__name__} model: load it with sb3_psmpc.ActorPolicy.load"
+            )
 
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
         """SB3's ``set_env``; a GoalEnv (Dict observations) is flattened, as in the constructor and :meth:`load`."""

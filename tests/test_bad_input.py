@@ -188,6 +188,53 @@ def test_episode_start_of_the_wrong_length_is_named(tiny_kwargs) -> None:
         model.predict(obs, state=state, episode_start=np.zeros(3, dtype=bool), deterministic=True)
 
 
+@pytest.mark.parametrize(
+    "name,bad",
+    [
+        ("actor_episodes_per_iter", -1),
+        ("actor_epochs", 0),
+        ("actor_batch_size", 0),
+        ("label_states_per_iter", -1),
+        ("label_max_age", 0),
+        ("label_max_age", 1.5),
+        ("actor_episodes_per_iter", 1.5),
+    ],
+)
+def test_distillation_counts_are_checked(name: str, bad: Any) -> None:
+    with pytest.raises(ValueError, match=f"{name} must be an int >= "):
+        PSMPC("MlpPolicy", "Pendulum-v1", distill=True, **{name: bad})
+
+
+def test_distillation_without_any_label_or_rate_is_refused() -> None:
+    with pytest.raises(ValueError, match="label_states_per_iter=0 with relabel='ensemble-mean' gives the actor no labels"):
+        PSMPC("MlpPolicy", "Pendulum-v1", distill=True, label_states_per_iter=0)
+    PSMPC("MlpPolicy", "Pendulum-v1", distill=True, label_states_per_iter=0, relabel="executed")  # labels as it acts
+    with pytest.raises(ValueError, match="actor_learning_rate must be a number > 0"):
+        PSMPC("MlpPolicy", "Pendulum-v1", distill=True, actor_learning_rate=0.0)
+
+
+def test_a_model_file_and_an_actor_file_are_told_apart(tiny_kwargs, tmp_path) -> None:
+    from sb3_psmpc.policies import ActorPolicy
+
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, distill=True, **tiny_kwargs)
+    model.save(tmp_path / "model.zip")
+    model.export_actor(tmp_path / "actor.zip")
+    with pytest.raises(ValueError, match=r"single policy saved by torch.*ActorPolicy.load"):
+        PSMPC.load(tmp_path / "actor.zip")
+    with pytest.raises(ValueError, match=r"is a model file \(PSMPC.save\), not an actor.*model.actor"):
+        ActorPolicy.load(str(tmp_path / "model.zip"))
+    (tmp_path / "half.zip").write_bytes((tmp_path / "actor.zip").read_bytes()[:300])
+    with pytest.raises(ValueError, match="Could not load an ActorPolicy.*truncated or corrupt"):
+        ActorPolicy.load(str(tmp_path / "half.zip"))
+
+
+def test_unknown_hyperparameter_file_is_named() -> None:
+    from sb3_psmpc import load_hyperparams
+
+    with pytest.raises(ValueError, match="No hyperparameter file for algo 'sac'"):
+        load_hyperparams("Pendulum-v1", algo="sac")
+
+
 def test_train_freq_and_learning_starts_are_checked() -> None:
     with pytest.raises(ValueError, match="train_freq"):
         PSMPC("MlpPolicy", "Pendulum-v1", train_freq=(1, "episode"))  # type: ignore[arg-type]  # SAC's form, refused

@@ -58,6 +58,42 @@ def test_harness_writes_csv_summary_and_plot(tmp_path) -> None:
     summary = (out / "summary.md").read_text()
     assert "| Pendulum-v1 | sac | 60 |" in summary
     assert os.path.getsize(out / "curves.png") > 1000
+    progress = (out / "progress.csv").read_text().splitlines()
+    assert len(progress) == 1 + len(rows)  # a header and each evaluation, as it was made
+    main(["--algos", "sac", "--envs", "Pendulum-v1", "--seeds", "0", "--budget", "30", "--n-eval-episodes", "1",
+          "--workers", "1", "--out", str(out)])  # fmt: skip
+    # A second sweep into the same folder: its own evaluations only, as in results.csv (rewritten).
+    assert len((out / "progress.csv").read_text().splitlines()) == 1 + len(read_csv(str(out / "results.csv")))
+
+
+@pytest.mark.parametrize(
+    "args,message",
+    [
+        (["--budget", "0"], "--budget must be >= 1"),
+        (["--eval-freq", "0"], "--eval-freq must be >= 1"),
+        (["--n-eval-episodes", "0"], "--n-eval-episodes must be >= 1"),
+        (["--workers", "0"], "--workers must be >= 1"),
+        (["--overrides", "[1, 2]"], "--overrides must be a JSON object"),
+    ],
+)
+def test_the_harness_refuses_bad_arguments_by_name(args, message, capsys) -> None:
+    with pytest.raises(SystemExit):
+        main(args)
+    assert message in capsys.readouterr().err
+
+
+def test_the_benchmark_refuses_bad_arguments_by_name(capsys) -> None:
+    from sb3_psmpc.benchmark import main as benchmark_main
+
+    for args, message in (
+        (["planner", "--tiny", "--repeats", "0"], "--repeats must be >= 1"),
+        (["planner", "--tiny", "--n-envs", "0"], "--n-envs must be >= 1"),
+        (["refit", "--tiny", "--threads", "0"], "--threads must be >= 1"),
+        (["refit", "--tiny", "--transitions", "0"], "--transitions must be >= 2"),
+    ):
+        with pytest.raises(SystemExit):
+            benchmark_main(args)
+        assert message in capsys.readouterr().err
 
 
 def test_ray_path_with_a_local_cluster(tmp_path) -> None:

@@ -199,6 +199,23 @@ def test_act_with_survives_save_load_and_export(distilled, tmp_path) -> None:
     np.testing.assert_array_equal(alone.predict(obs, deterministic=True)[0], action)
 
 
+def test_load_takes_act_with_and_actor_learning_rate(distilled, tmp_path) -> None:
+    distilled.act_with = "planner"
+    distilled.save(tmp_path / "m.zip")
+    obs = np.array([0.5, 0.5, 0.1], dtype=np.float32)
+    loaded = PSMPC.load(tmp_path / "m.zip", act_with="actor")  # a property: set through its check, not __dict__
+    assert loaded.act_with == "actor"
+    expected = distilled.actor.predict(obs, deterministic=True)[0]
+    np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], expected)
+    with pytest.raises(ValueError, match="act_with must be 'planner' or 'actor'"):
+        PSMPC.load(tmp_path / "m.zip", act_with="bogus")
+    # The saved optimiser state holds the old rate; the rate given to load is the one the next actor fit uses.
+    faster = PSMPC.load(tmp_path / "m.zip", env="Pendulum-v1", actor_learning_rate=0.05)
+    faster.learn(400, reset_num_timesteps=False)
+    assert faster.actor is not None
+    assert [group["lr"] for group in faster.actor.optimizer.param_groups] == [0.05]
+
+
 def test_distillation_off_leaves_behaviour_identical(tiny_kwargs) -> None:
     def run(**extra) -> PSMPC:
         model = PSMPC("MlpPolicy", "Pendulum-v1", seed=3, **tiny_kwargs, **extra)
@@ -654,6 +671,13 @@ def test_final_relabel_fit_kept_refits_on_the_final_labels_and_every_label_kept(
         model.refit_actor("everything")
     with pytest.raises(ValueError, match="holds none"):
         PSMPC("MlpPolicy", "Pendulum-v1", distill=True, **tiny_kwargs).refit_actor()
+    # Under the executed modes the newest chunk is one executed step's label: "final" must not fit on that alone.
+    executed = PSMPC("MlpPolicy", "Pendulum-v1", seed=5, distill=True, relabel="executed", actor_epochs=2, **tiny_kwargs)
+    executed.learn(100)
+    assert len(executed.replay_buffer.label_chunks[-1].states) == 1
+    with pytest.raises(ValueError, match="relabel_with_final_planner"):
+        executed.refit_actor("final")
+    executed.refit_actor("kept")
 
 
 def test_the_benchmarks_refit_again_starts_each_refit_from_the_actor_before_the_relabelling(tiny_kwargs, monkeypatch) -> None:

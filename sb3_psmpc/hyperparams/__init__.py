@@ -14,7 +14,11 @@ _NON_KWARGS = ("n_timesteps", "policy", "n_envs", "normalize", "env_wrapper")
 
 
 def _read(algo: str) -> dict[str, dict[str, Any]]:
-    text = resources.files(__package__).joinpath(f"{algo}.yml").read_text()
+    path = resources.files(__package__).joinpath(f"{algo}.yml")
+    if not path.is_file():
+        # Only PSMPC's (and MPC's, the same kwargs) are kept here: SAC runs on SB3's defaults (or the RL Zoo's).
+        raise ValueError(f"No hyperparameter file for algo {algo!r}: this package holds only 'psmpc' (psmpc.yml)")
+    text = path.read_text()
     return yaml.safe_load(text)
 
 
