@@ -885,12 +885,16 @@ class PSMPC(BaseAlgorithm):
         self.logger.record("time/final_relabel_s", time.perf_counter() - began)
         return nll
 
-    def refit_actor(self, fit_on: str = "kept") -> float:
+    def refit_actor(self, fit_on: str = "kept", fresh: bool = False) -> float:
         """One more actor fit on D' as it stands, with no new labels: on its newest chunk of labels alone
         (``"final"``, after :meth:`relabel_with_final_planner` the final planner's) or on every chunk that
         ``label_max_age`` keeps (``"kept"``). It counts as an actor fit (the clock ``label_max_age`` ages by).
 
         :param fit_on: ``"final"`` or ``"kept"``
+        :param fresh: fit a newly initialised actor of the same size and features, with its own optimiser, instead
+            of the current one. On the arm, two runs' actors as Algorithm 2 left them scored 0.89 / 0.87 of the
+            planner; fresh actors fitted on the same kept labels scored 0.98-0.99 (docs/benchmarks.md, "Distillation",
+            twenty-fourth session)
         :return: the actor's NLL after the fit (last epoch)
         """
         if self.policy.actor is None:
@@ -909,6 +913,8 @@ class PSMPC(BaseAlgorithm):
                 "refit_actor('kept')"
             )
         self._drop_aged_labels()
+        if fresh:
+            self.policy.actor = ActorPolicy(**self.policy.actor._get_constructor_parameters()).to(self.device)
         chunks = self.replay_buffer.label_chunks
         nll, n_states = self._fit_actor_on(chunks[-1:] if fit_on == "final" else chunks)
         self._actor_fits += 1

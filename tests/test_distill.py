@@ -678,6 +678,16 @@ def test_final_relabel_fit_kept_refits_on_the_final_labels_and_every_label_kept(
     with pytest.raises(ValueError, match="relabel_with_final_planner"):
         executed.refit_actor("final")
     executed.refit_actor("kept")
+    # fresh=True: a newly initialised actor of the same size, features and rate, fitted on every kept label.
+    warm = executed.actor
+    assert warm is not None
+    executed.refit_actor("kept", fresh=True)
+    fresh = executed.actor
+    assert fresh is not None and fresh is not warm and executed.policy.actor is fresh
+    assert fresh._get_constructor_parameters() == warm._get_constructor_parameters()
+    assert fitted_sizes[-1] == sum(len(c.states) for c in executed.replay_buffer.label_chunks)
+    assert not th.equal(fresh.head.weight, warm.head.weight)
+    assert [group["lr"] for group in fresh.optimizer.param_groups] == [executed.actor_learning_rate]
 
 
 def test_the_benchmarks_refit_again_starts_each_refit_from_the_actor_before_the_relabelling(tiny_kwargs, monkeypatch) -> None:
