@@ -893,7 +893,7 @@ class PSMPC(BaseAlgorithm):
         :param fit_on: ``"final"`` or ``"kept"``
         :param fresh: fit a newly initialised actor of the same size and features, with its own optimiser, instead
             of the current one. On the arm, two runs' actors as Algorithm 2 left them scored 0.89 / 0.87 of the
-            planner; fresh actors fitted on the same kept labels scored 0.98-0.99 (docs/benchmarks.md, "Distillation",
+            planner; fresh actors fitted on the same kept labels scored 0.94-0.99 (docs/benchmarks.md, "Distillation",
             twenty-fourth session)
         :return: the actor's NLL after the fit (last epoch)
         """
