@@ -68,7 +68,6 @@ def refit_again(model: Any) -> Callable[[Any, str], None]:
         model.actor.optimizer.load_state_dict(optimizer)
         model._actor_fits = fits
         model.replay_buffer.label_chunks = chunks + [final_labels]
-        model._newest_labels_are_final = True  # as relabel_with_final_planner leaves it
         model.refit_actor(fit_on)
 
     return refit

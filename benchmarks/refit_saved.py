@@ -109,7 +109,7 @@ def run(
         row["relabel_s"] = time.perf_counter() - began
         final_labels = model.replay_buffer.label_chunks[-1]
     else:
-        final_labels = LabelChunk(model._actor_fits, *read_labels(labels_path, model.actor))
+        final_labels = LabelChunk(model._actor_fits, *read_labels(labels_path, model.actor), final=True)
         row["relabel_s"], row["states"] = float("nan"), len(final_labels.states)  # labelled by an earlier run
     if save_labels is not None:
         np.savez(save_labels, states=final_labels.states, labels=final_labels.labels)

@@ -28,11 +28,13 @@ class Transitions(NamedTuple):
 
 
 class LabelChunk(NamedTuple):
-    """States of ``D'`` with the planner's actions there, made before actor fit number ``made_at``."""
+    """States of ``D'`` with the planner's actions there, made before actor fit number ``made_at``; ``final``: by
+    the final planner (``PSMPC.relabel_with_final_planner``), what ``refit_actor("final")`` fits on."""
 
     made_at: int
     states: np.ndarray
     labels: np.ndarray
+    final: bool = False  # chunks pickled before this field existed read as not final
 
 
 class TransitionBuffer(ReplayBuffer):

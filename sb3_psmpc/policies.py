@@ -43,6 +43,17 @@ LABEL_WARM_STARTS = ("none", "actor")
 _DTYPES: dict[str, th.dtype | None] = {"auto": None, "float32": th.float32, "bfloat16": th.bfloat16}
 
 
+def zip_member_names(path: Any) -> list[str] | None:
+    """Member names of the zip archive at ``path`` (a path or a file object at the archive's start), or ``None``
+    where it is no zip: tells a model file (SB3's ``data`` and ``policy.pth``) from a policy file (torch's own
+    archive) when either is loaded with the other's ``load``."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            return archive.namelist()
+    except (zipfile.BadZipFile, OSError, ValueError):
+        return None
+
+
 def _observation_seed(obs: np.ndarray) -> int:
     """A 56-bit seed from the bytes of the float32 observation: equal observations give equal seeds."""
     digest = hashlib.blake2b(np.ascontiguousarray(obs, dtype=np.float32).tobytes(), digest_size=7).digest()
@@ -587,12 +598,8 @@ class ActorPolicy(BasePolicy):
         try:
             return super().load(path, device)  # type: ignore[return-value]
         except (RuntimeError, pickle.UnpicklingError, EOFError, KeyError, zipfile.BadZipFile) as error:
-            try:
-                with zipfile.ZipFile(path) as archive:
-                    is_model_file = "data" in archive.namelist() and "policy.pth" in archive.namelist()
-            except (zipfile.BadZipFile, OSError):
-                is_model_file = False
-            if is_model_file:
+            names = zip_member_names(path) or []
+            if "data" in names and "policy.pth" in names:
                 raise ValueError(
                     f"{path!r} is a model file (PSMPC.save), not an actor: load the model with PSMPC.load(path) and "
                     "use model.actor, or write the actor alone with model.export_actor"

@@ -32,7 +32,7 @@ from stable_baselines3.common.vec_env import VecEnv
 from sb3_psmpc.buffers import LabelChunk, TransitionBuffer, Transitions
 from sb3_psmpc.dynamics import MIN_FIT_TRANSITIONS, check_fit_options
 from sb3_psmpc.planning import cpu_has_native_bf16, resolve_terminal_cost
-from sb3_psmpc.policies import LABEL_WARM_STARTS, ActorPolicy, MPCPolicy, PlanState
+from sb3_psmpc.policies import LABEL_WARM_STARTS, ActorPolicy, MPCPolicy, PlanState, zip_member_names
 from sb3_psmpc.rewards import (
     GoalEnvReward,
     get_reward_spec,
@@ -280,17 +280,22 @@ class PSMPC(BaseAlgorithm):
             raise ValueError(
                 f"learning_starts must be an int >= 0 (random env steps before planning), got {learning_starts!r}"
             )
-        for name, value in (
-            ("ensemble_size", ensemble_size),
-            ("horizon", horizon),
-            ("population_size", population_size),
-            ("cem_iterations", cem_iterations),
-            ("num_particles", num_particles),
-            ("batch_size", batch_size),
-            ("model_epochs", model_epochs),
+        for name, value, least in (
+            ("ensemble_size", ensemble_size, 1),
+            ("horizon", horizon, 1),
+            ("population_size", population_size, 1),
+            ("cem_iterations", cem_iterations, 1),
+            ("num_particles", num_particles, 1),
+            ("batch_size", batch_size, 1),
+            ("model_epochs", model_epochs, 1),
+            ("actor_episodes_per_iter", actor_episodes_per_iter, 0),
+            ("actor_epochs", actor_epochs, 1),
+            ("actor_batch_size", actor_batch_size, 1),
+            ("label_states_per_iter", label_states_per_iter, 0),
+            ("label_max_age", 1 if label_max_age is None else label_max_age, 1),
         ):
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-                raise ValueError(f"{name} must be an int >= 1, got {value!r}")
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
+                raise ValueError(f"{name} must be an int >= {least}, got {value!r}")
         if exploration not in EXPLORATIONS:
             raise ValueError(f"exploration must be one of {EXPLORATIONS}, got {exploration!r}")
         check_fit_options(model_loss, model_selection, holdout_ratio, patience, "model_loss", "model_selection")
@@ -325,15 +330,6 @@ class PSMPC(BaseAlgorithm):
         self.planning_dtype = planning_dtype
         if relabel not in RELABEL_MODES:
             raise ValueError(f"relabel must be one of {RELABEL_MODES}, got {relabel!r}")
-        for name, value, least in (
-            ("actor_episodes_per_iter", actor_episodes_per_iter, 0),
-            ("actor_epochs", actor_epochs, 1),
-            ("actor_batch_size", actor_batch_size, 1),
-            ("label_states_per_iter", label_states_per_iter, 0),
-            ("label_max_age", 1 if label_max_age is None else label_max_age, 1),
-        ):
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
-                raise ValueError(f"{name} must be an int >= {least}, got {value!r}")
         if not (isinstance(actor_learning_rate, (int, float)) and actor_learning_rate > 0):
             raise ValueError(f"actor_learning_rate must be a number > 0, got {actor_learning_rate!r}")
         if distill and label_states_per_iter == 0 and not relabel.startswith("executed"):
@@ -371,7 +367,6 @@ class PSMPC(BaseAlgorithm):
         # D' (labelled states, in chunks tagged by the actor fit they were made before) and the DAgger states of
         # label_from="actor" live in the replay buffer; this counts the actor's fits, the chunks' clock.
         self._actor_fits = 0
-        self._newest_labels_are_final = False  # set by _add_labels: refit_actor("final") needs the final planner's
         self.env_id = env_id
         self._n_updates = 0
         # The known reward is checked against the env's own rewards at the first refit on each env the model is
@@ -906,7 +901,7 @@ class PSMPC(BaseAlgorithm):
                 "refit_actor fits on the labels of D', and it holds none: call learn() first (after load(), "
                 "load_replay_buffer(): the labels are kept in the replay buffer file)"
             )
-        if fit_on == "final" and not getattr(self, "_newest_labels_are_final", True):
+        if fit_on == "final" and not self.replay_buffer.label_chunks[-1].final:
             raise ValueError(
                 "refit_actor('final') fits on the final planner's labels, and the newest labels of D' are not theirs "
                 "(they are one iteration's, or one executed step's): call relabel_with_final_planner() first, or "
@@ -932,8 +927,7 @@ class PSMPC(BaseAlgorithm):
         return np.concatenate([visited, self.replay_buffer.sample_states(n_states - len(visited), rng)])
 
     def _add_labels(self, states: np.ndarray, labels: np.ndarray, final: bool = False) -> None:
-        self.replay_buffer.label_chunks.append(LabelChunk(self._actor_fits, states, labels))
-        self._newest_labels_are_final = final  # what refit_actor("final") may fit on
+        self.replay_buffer.label_chunks.append(LabelChunk(self._actor_fits, states, labels, final))
 
     @property
     def actor(self) -> ActorPolicy | None:
@@ -1175,13 +1169,9 @@ class PSMPC(BaseAlgorithm):
     def _refuse_a_policy_file(cls, path: str | pathlib.Path | io.BufferedIOBase, rewind: int | None) -> None:
         """Raise a clear error when ``path`` is a policy file (``ActorPolicy.save``, ``export_actor``): torch's own
         archive format, which is a zip too, but without a model's ``data``."""
-        try:
-            if rewind is not None:
-                cast(io.IOBase, path).seek(rewind)
-            with zipfile.ZipFile(path) as archive:  # type: ignore[arg-type]
-                names = archive.namelist()
-        except (zipfile.BadZipFile, OSError, ValueError):
-            return
+        if rewind is not None:
+            cast(io.IOBase, path).seek(rewind)
+        names = zip_member_names(path) or []
         if "data" not in names and any(name.endswith("/data.pkl") for name in names):
             raise ValueError(
                 f"{path!r} holds a single policy saved by torch (an exported actor: ActorPolicy.save or "
