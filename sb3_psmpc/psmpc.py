@@ -173,6 +173,12 @@ class PSMPC(BaseAlgorithm):
         goal-reaching task the final labels cover the goals of their few episodes only (3,000 states of the
         7-DoF arm are its last 20 goals), while the whole data set holds every goal the run saw. On the arm,
         ``"kept"`` scored above ``"final"`` on each of 3 seeds (docs/benchmarks.md, "Distillation", twentieth session)
+    :param final_fresh_actor: when ``learn`` reaches its budget, replace the actor by a newly initialised one (same
+        size, features and rate, its own optimiser) fitted on the labels D' keeps (``refit_actor("kept", fresh=True)``),
+        or with ``final_relabel_states > 0`` on the final relabelling's labels (``final_relabel_fit``). The actor that
+        Algorithm 2 warm-starts from fit to fit is fitted on labels that change under it; on the arm a fresh fit of a
+        whole run's own kept labels scored 0.94-0.99 of the planner where the run's last fit scored 0.87-0.89
+        (docs/benchmarks.md, "Distillation", twenty-fourth session). Costs ``actor_epochs`` over every kept label
     :param plan_with_actor: every plan also scores the actor's own action sequence as one more candidate of each
         CEM iteration (TD-MPC2's policy prior), so the planner keeps what the actor does when the model rates it
         higher than anything the search found; needs ``distill=True``
@@ -238,6 +244,7 @@ class PSMPC(BaseAlgorithm):
         plan_with_actor: bool = False,
         final_relabel_states: int = 0,
         final_relabel_fit: str = "final",
+        final_fresh_actor: bool = False,
         policy_kwargs: dict[str, Any] | None = None,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
@@ -363,6 +370,12 @@ class PSMPC(BaseAlgorithm):
         if final_relabel_fit not in FINAL_RELABEL_FITS:
             raise ValueError(f"final_relabel_fit must be one of {FINAL_RELABEL_FITS}, got {final_relabel_fit!r}")
         self.final_relabel_fit = final_relabel_fit
+        if not isinstance(final_fresh_actor, (bool, np.bool_)) or (final_fresh_actor and not distill):
+            raise ValueError(
+                "final_fresh_actor fits a new actor at the end of learn: it must be a bool, and True only with "
+                f"distill=True, got {final_fresh_actor!r}"
+            )
+        self.final_fresh_actor = bool(final_fresh_actor)
         self._act_with = "planner"
         # D' (labelled states, in chunks tagged by the actor fit they were made before) and the DAgger states of
         # label_from="actor" live in the replay buffer; this counts the actor's fits, the chunks' clock.
@@ -564,9 +577,13 @@ class PSMPC(BaseAlgorithm):
             # returned (and saved, and evaluated) has learned from every episode it collected.
             self._fit_iteration()
             self._dump_logs()  # this fit's losses in a full row (timesteps, episodes), as the episodes' dumps carry the others
-        if self.final_relabel_states > 0 and self.num_timesteps >= total_timesteps and self._actor_fits > 0:
-            self.relabel_with_final_planner(self.final_relabel_states)
-            self._dump_logs()
+        if self.num_timesteps >= total_timesteps and self._actor_fits > 0:  # the budget reached, with an actor fitted
+            if self.final_relabel_states > 0:
+                self.relabel_with_final_planner(self.final_relabel_states, fresh=self.final_fresh_actor)
+                self._dump_logs()
+            elif self.final_fresh_actor:
+                self.refit_actor("kept", fresh=True)
+                self._dump_logs()
         callback.on_training_end()
         return self
 
@@ -846,7 +863,7 @@ class PSMPC(BaseAlgorithm):
             group["lr"] = self.actor_learning_rate
         return self.policy.actor.fit(states, labels, self.actor_epochs, self.actor_batch_size), len(states)
 
-    def relabel_with_final_planner(self, max_states: int, fit_on: str | None = None) -> float:
+    def relabel_with_final_planner(self, max_states: int, fit_on: str | None = None, fresh: bool = False) -> float:
         """Label the buffer's most recent states with the current planner and refit the actor on those labels.
 
         The states are the last ``max_states`` of D (whole episodes from the newest back: the planner's and the
@@ -857,6 +874,7 @@ class PSMPC(BaseAlgorithm):
 
         :param max_states: states to label at most
         :param fit_on: ``"final"`` or ``"kept"``; ``None`` takes the model's ``final_relabel_fit``
+        :param fresh: fit a newly initialised actor, as :meth:`refit_actor` says
         :return: the actor's NLL after the fit (last epoch)
         """
         if self.policy.actor is None:
@@ -876,14 +894,16 @@ class PSMPC(BaseAlgorithm):
         states = np.concatenate(episodes)
         labels = np.concatenate(self.policy.label_episodes(episodes))
         self._add_labels(states, labels, final=True)
-        nll = self.refit_actor(fit_on)
+        self._drop_aged_labels()  # these labels are the next fit's: the older ones age by it, as in train_actor
+        nll = self.refit_actor(fit_on, fresh)
         self.logger.record("time/final_relabel_s", time.perf_counter() - began)
         return nll
 
     def refit_actor(self, fit_on: str = "kept", fresh: bool = False) -> float:
         """One more actor fit on D' as it stands, with no new labels: on its newest chunk of labels alone
-        (``"final"``, after :meth:`relabel_with_final_planner` the final planner's) or on every chunk that
-        ``label_max_age`` keeps (``"kept"``). It counts as an actor fit (the clock ``label_max_age`` ages by).
+        (``"final"``, after :meth:`relabel_with_final_planner` the final planner's) or on every chunk D' holds
+        (``"kept"``: what the last fit saw, as ``label_max_age`` kept it, and any executed labels collected since).
+        It counts as an actor fit (the clock ``label_max_age`` ages by).
 
         :param fit_on: ``"final"`` or ``"kept"``
         :param fresh: fit a newly initialised actor of the same size and features, with its own optimiser, instead
@@ -907,7 +927,8 @@ class PSMPC(BaseAlgorithm):
                 "(they are one iteration's, or one executed step's): call relabel_with_final_planner() first, or "
                 "refit_actor('kept')"
             )
-        self._drop_aged_labels()
+        # No labels are dropped here: with none added since the last fit, "kept" is what that fit saw (dropping by
+        # the advanced clock would leave label_max_age=1 with nothing to fit on).
         if fresh:
             self.policy.actor = ActorPolicy(**self.policy.actor._get_constructor_parameters()).to(self.device)
         chunks = self.replay_buffer.label_chunks

@@ -690,6 +690,35 @@ def test_final_relabel_fit_kept_refits_on_the_final_labels_and_every_label_kept(
     assert [group["lr"] for group in fresh.optimizer.param_groups] == [executed.actor_learning_rate]
 
 
+def test_final_fresh_actor_ends_learn_with_a_new_actor_fitted_on_what_the_last_fit_saw(tiny_kwargs, monkeypatch) -> None:
+    fits: list[tuple[ActorPolicy, int]] = []
+    original_fit = ActorPolicy.fit
+
+    def recording_fit(self, states, labels, *args, **kwargs):  # type: ignore[no-untyped-def]
+        fits.append((self, len(states)))
+        return original_fit(self, states, labels, *args, **kwargs)
+
+    monkeypatch.setattr(ActorPolicy, "fit", recording_fit)
+    kwargs = dict(distill=True, relabel="executed+member", label_states_per_iter=4, actor_epochs=2, **tiny_kwargs)
+    kwargs["learning_starts"] = 200
+    # A random episode, an MPC episode and an actor episode: the budget ends with a fit, after which label_max_age=1
+    # keeps only that fit's labels (the refit used to age them out by the advanced clock and fit on nothing).
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=3, label_max_age=1, final_fresh_actor=True, **kwargs)
+    model.learn(600)
+    (trained, trained_size), (last, last_size) = fits[-2], fits[-1]
+    assert last is model.actor and last is not trained
+    assert last._get_constructor_parameters() == trained._get_constructor_parameters()
+    assert last_size == trained_size == sum(len(c.states) for c in model.replay_buffer.label_chunks) > 4
+    # With a final relabelling, the fresh actor is fitted on its labels (final_relabel_fit="final": those alone).
+    fits.clear()
+    relabelled = PSMPC("MlpPolicy", "Pendulum-v1", seed=3, final_relabel_states=50, final_fresh_actor=True, **kwargs)
+    relabelled.learn(600)
+    assert fits[-1][0] is relabelled.actor and fits[-1][0] is not fits[-2][0] and fits[-1][1] == 50
+    for bad in (dict(final_fresh_actor=True), dict(distill=True, final_fresh_actor="yes")):
+        with pytest.raises(ValueError, match="final_fresh_actor"):
+            PSMPC("MlpPolicy", "Pendulum-v1", **bad)  # type: ignore[arg-type]
+
+
 def test_the_benchmarks_refit_again_starts_each_refit_from_the_actor_before_the_relabelling(tiny_kwargs, monkeypatch) -> None:
     # refit_saved.py and final_relabel.py compare refits of one relabelling; each must start where the first did.
     import pathlib
