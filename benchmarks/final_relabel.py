@@ -98,6 +98,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", default="results/final_relabel")
     parser.add_argument("--save", action="store_true", help="save each trained model and replay buffer in --out/models")
     args = parser.parse_args(argv)
+    if args.overrides.get("final_fresh_actor"):  # "before" must be Algorithm 2's own last fit, not a fresh one
+        parser.error("--overrides final_fresh_actor: this script scores the run's own actor first; use benchmarks/distill.py")
     budget = args.budget or BUDGETS[args.env]
     save_dir = os.path.join(args.out, "models") if args.save else None
     if save_dir is not None:
