@@ -177,8 +177,9 @@ class PSMPC(BaseAlgorithm):
         size, features and rate, its own optimiser) fitted on the labels D' keeps (``refit_actor("kept", fresh=True)``),
         or with ``final_relabel_states > 0`` on the final relabelling's labels (``final_relabel_fit``). The actor that
         Algorithm 2 warm-starts from fit to fit is fitted on labels that change under it; on the arm a fresh fit of a
-        whole run's own kept labels scored 0.94-0.99 of the planner where the run's last fit scored 0.87-0.89
-        (docs/benchmarks.md, "Distillation", twenty-fourth session). Costs ``actor_epochs`` over every kept label
+        whole run's own kept labels scored 0.94-0.99 of the planner where the run's last fit scored 0.87-0.89 (seeds
+        0-1), and a seed 2 run with this option 0.98 (docs/benchmarks.md, "Distillation", twenty-fourth and
+        twenty-fifth sessions). Costs ``actor_epochs`` over every kept label
     :param plan_with_actor: every plan also scores the actor's own action sequence as one more candidate of each
         CEM iteration (TD-MPC2's policy prior), so the planner keeps what the actor does when the model rates it
         higher than anything the search found; needs ``distill=True``
