@@ -104,6 +104,9 @@ Pusher-v5:
   batch_size: 256
   policy_kwargs:
     net_arch: [200, 200, 200]
+    # The goal (obs 20-22) is the same point in every episode: the planner copies it instead of predicting it.
+    # 3 seeds with it: -40.70 / -39.58 / -39.06 at 10k (docs/benchmarks.md, twenty-fifth session).
+    frozen_obs_dims: [20, 21, 22]
 
 HalfCheetah-v5:
   n_timesteps: 50000
