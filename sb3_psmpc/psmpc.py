@@ -578,13 +578,13 @@ class PSMPC(BaseAlgorithm):
             # returned (and saved, and evaluated) has learned from every episode it collected.
             self._fit_iteration()
             self._dump_logs()  # this fit's losses in a full row (timesteps, episodes), as the episodes' dumps carry the others
-        if self.num_timesteps >= total_timesteps and self._actor_fits > 0:  # the budget reached, with an actor fitted
+        final_fit = self.final_relabel_states > 0 or self.final_fresh_actor
+        if final_fit and self.num_timesteps >= total_timesteps and self._actor_fits > 0:  # the budget reached, an actor fitted
             if self.final_relabel_states > 0:
                 self.relabel_with_final_planner(self.final_relabel_states, fresh=self.final_fresh_actor)
-                self._dump_logs()
-            elif self.final_fresh_actor:
+            else:
                 self.refit_actor("kept", fresh=True)
-                self._dump_logs()
+            self._dump_logs()
         callback.on_training_end()
         return self
 
