@@ -37,6 +37,7 @@ def main(argv: list[str] | None = None) -> None:
         "--overrides", type=json.loads, default={}, help='JSON kwargs for PSMPC/MPC, e.g. \'{"optimizer": "icem"}\''
     )
     parser.add_argument("--out", default="results/sample_efficiency")
+    parser.add_argument("--log-dir", default=None, help="TensorBoard logs and each run's final model go here")
     parser.add_argument("--summarize-only", action="store_true", help="rebuild summary.md and the plot from results.csv")
     parser.add_argument(
         "--order",
@@ -80,6 +81,7 @@ def main(argv: list[str] | None = None) -> None:
                 budget_of(env_id) // args.eval_points,
                 args.n_eval_episodes,
                 dict(args.overrides) if algo != "sac" else {},
+                log_dir=args.log_dir,
                 progress_csv=os.path.join(args.out, "progress.csv"),
             )
             for algo, env_id, seed in keys

@@ -29,6 +29,8 @@ __all__ = ["ProbabilisticEnsemble", "FitReport", "PlanningWeights"]
 LOSS_TYPES = ("nll", "mse")
 HOLDOUT_SELECTIONS = ("mse", "nll")
 MIN_FIT_TRANSITIONS = 2  # a fit needs a spread to normalise by
+# The target normaliser's smallest scale: a target dim whose std is below it counts as constant (see fit_target_normalizer).
+CONSTANT_TARGET_STD = 1e-6
 
 _ACTIVATIONS: dict[str, Callable[[th.Tensor], th.Tensor]] = {"silu": F.silu, "relu": F.relu, "tanh": th.tanh, "elu": F.elu}
 # In place, for the rollout buffers: no new hidden-sized tensor per layer and step.
@@ -367,7 +369,11 @@ class ProbabilisticEnsemble(nn.Module):
         targets = targets.astype(np.float64)
         std = targets.std(axis=0, keepdims=True)
         self.target_mean.copy_(th.as_tensor(targets.mean(axis=0, keepdims=True), dtype=th.float32))
-        self.target_std.copy_(th.as_tensor(np.where(std < 1e-6, 1.0, std), dtype=th.float32))
+        # A dim whose delta never varies in the data (Pusher's object height, a fixed goal, Reacher's target) is
+        # predicted as that constant: its scale is the floor, not 1. With 1, the networks' small errors and the
+        # log-variance floor (std ~e^-5 in standardised units) came out in raw units, ~1 cm of drift and noise per
+        # step in Pusher's object and goal. Training is unchanged (the standardised target is 0 either way).
+        self.target_std.copy_(th.as_tensor(np.maximum(std, CONSTANT_TARGET_STD), dtype=th.float32))
 
     @staticmethod
     def _nll_terms(logvar: th.Tensor, sq_err: th.Tensor) -> th.Tensor:

@@ -259,3 +259,30 @@ def test_predict_takes_float64_tensors() -> None:
     mean32, logvar32 = ens.predict(th.as_tensor(obs[:5], dtype=th.float32), th.as_tensor(act[:5], dtype=th.float32))
     th.testing.assert_close(mean64, mean32)
     th.testing.assert_close(logvar64, logvar32)
+
+
+def test_a_dim_whose_delta_never_varies_is_predicted_as_that_constant_with_no_spread() -> None:
+    # Pusher's object height and goal: before, the target normaliser left such dims at scale 1, so the networks'
+    # errors and the log-variance floor (std ~7e-3 after a fit) came out in raw units as drift and noise per step.
+    obs, act, nxt = linear_data(400, noise=0.01)
+    const = np.full((len(obs), 1), 0.3, dtype=np.float32)  # a fixed goal coordinate: delta 0
+    clock = np.arange(len(obs), dtype=np.float32).reshape(-1, 1) * 0.1  # moves by exactly 0.05 every step
+    obs_c, nxt_c = np.hstack([obs, const, clock]), np.hstack([nxt, const, clock + 0.05])
+    th.manual_seed(0)
+    ens = ProbabilisticEnsemble(4, 1, ensemble_size=3, hidden_sizes=(32, 32))
+    ens.fit(obs_c, act, nxt_c, epochs=60, patience=61, rng=np.random.default_rng(0))
+    o, a = th.as_tensor(obs_c[:50]), th.as_tensor(act[:50])
+    with th.no_grad():
+        mean, logvar = ens.predict(o, a)
+    true_delta = th.as_tensor(nxt[:50] - obs[:50])
+    assert float(((mean[..., :2] - true_delta) ** 2).mean()) < 0.5 * float((true_delta**2).mean())  # still learned
+    th.testing.assert_close(mean[..., 2:], th.tensor([0.0, 0.05]).expand_as(mean[..., 2:]), rtol=0, atol=1e-5)
+    assert float(th.exp(0.5 * logvar[..., 2:]).max()) < 1e-5
+    assert float(th.exp(0.5 * logvar[..., :2]).min()) > 1e-4  # the varying dims keep their predicted spread
+    # The planner's folded weights give the same, in fp32 and in bf16 (whose head bias holds 0.05 to ~5e-5).
+    for dtype, atol in ((th.float32, 1e-5), (th.bfloat16, 2e-4)):
+        pw = ens.planning_weights(th.arange(3), dtype=dtype)
+        with th.no_grad():
+            plan_mean, plan_std = ens.rollout_mean_std(pw, th.cat([o, a], dim=-1).unsqueeze(0).expand(3, -1, -1))
+        th.testing.assert_close(plan_mean[..., 2:], th.tensor([0.0, 0.05]).expand_as(plan_mean[..., 2:]), rtol=0, atol=atol)
+        assert float(plan_std[..., 2:].max()) < 1e-5
