@@ -29,8 +29,8 @@ __all__ = ["ProbabilisticEnsemble", "FitReport", "PlanningWeights"]
 LOSS_TYPES = ("nll", "mse")
 HOLDOUT_SELECTIONS = ("mse", "nll")
 MIN_FIT_TRANSITIONS = 2  # a fit needs a spread to normalise by
-# The target normaliser's smallest scale: a target dim whose std is below it counts as constant (see fit_target_normalizer).
-CONSTANT_TARGET_STD = 1e-6
+# A normaliser dim whose std is below this counts as constant: inputs keep scale 1, targets take it as their scale.
+CONSTANT_STD = 1e-6
 
 _ACTIVATIONS: dict[str, Callable[[th.Tensor], th.Tensor]] = {"silu": F.silu, "relu": F.relu, "tanh": th.tanh, "elu": F.elu}
 # In place, for the rollout buffers: no new hidden-sized tensor per layer and step.
@@ -361,7 +361,7 @@ class ProbabilisticEnsemble(nn.Module):
         mean = inputs.mean(axis=0, keepdims=True)
         std = inputs.std(axis=0, keepdims=True)
         # Constant inputs (e.g. a fixed goal) would divide by zero: leave them unscaled.
-        std = np.where(std < 1e-6, 1.0, std)
+        std = np.where(std < CONSTANT_STD, 1.0, std)
         self.input_mean.copy_(th.as_tensor(mean, dtype=th.float32))
         self.input_std.copy_(th.as_tensor(std, dtype=th.float32))
 
@@ -372,8 +372,8 @@ class ProbabilisticEnsemble(nn.Module):
         # A dim whose delta never varies in the data (Pusher's object height, a fixed goal, Reacher's target) is
         # predicted as that constant: its scale is the floor, not 1. With 1, the networks' small errors and the
         # log-variance floor (std ~e^-5 in standardised units) came out in raw units, ~1 cm of drift and noise per
-        # step in Pusher's object and goal. Training is unchanged (the standardised target is 0 either way).
-        self.target_std.copy_(th.as_tensor(np.maximum(std, CONSTANT_TARGET_STD), dtype=th.float32))
+        # step in Pusher's object and goal. For an exactly constant dim training is unchanged (its standardised target is 0).
+        self.target_std.copy_(th.as_tensor(np.maximum(std, CONSTANT_STD), dtype=th.float32))
 
     @staticmethod
     def _nll_terms(logvar: th.Tensor, sq_err: th.Tensor) -> th.Tensor:
