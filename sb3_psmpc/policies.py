@@ -29,6 +29,8 @@ __all__ = ["MPCPolicy", "ActorPolicy", "PlanState"]
 
 PlanState = tuple[np.ndarray, np.ndarray, np.ndarray]
 TransitionFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
+#: ``"thompson"``: one member per episode (PSMPC, Sec. IV-B); ``"none"``: the whole ensemble (plain MPC).
+EXPLORATIONS = ("thompson", "none")
 
 #: Seed of the generator that deterministic planning draws its samples from: a fixed seed makes the action a
 #: pure function of the weights, the observation and the state.
@@ -107,6 +109,9 @@ class MPCPolicy(BasePolicy):
     :param plan_with_actor: add the actor's own action sequence (:meth:`actor_plan`) to every CEM iteration's
         candidates, so the plan is never scored worse under the model than what the actor would do (TD-MPC2's
         policy prior); needs an actor
+    :param exploration: what :meth:`predict` does with ``deterministic=False``: ``"thompson"`` plans each env with
+        one member drawn when its episode starts, as PSMPC explores (Sec. IV-B); ``"none"`` plans with the whole
+        ensemble, as plain MPC does. PSMPC passes its own ``exploration``
     """
 
     # Registered as buffers in __init__; declared here so type checkers see tensors, not ``Tensor | Module``.
@@ -143,8 +148,12 @@ class MPCPolicy(BasePolicy):
         warm_start: bool = True,
         deterministic_noise: str = "fixed",
         terminal_cost: str | dict[str, Any] | None = None,
+        exploration: str = "none",
     ) -> None:
         super().__init__(observation_space, action_space)
+        if exploration not in EXPLORATIONS:
+            raise ValueError(f"exploration must be one of {EXPLORATIONS}, got {exploration!r}")
+        self.exploration = exploration
         if plan_with_actor and actor_kwargs is None:
             raise ValueError("plan_with_actor=True needs a distilled actor: construct the model with distill=True")
         assert isinstance(observation_space, spaces.Box) and isinstance(action_space, spaces.Box)
@@ -255,6 +264,7 @@ class MPCPolicy(BasePolicy):
             warm_start=self.warm_start,
             deterministic_noise=self.deterministic_noise,
             terminal_cost=self.terminal_cost_spec,
+            exploration=self.exploration,
         )
         return data
 
@@ -484,7 +494,8 @@ class MPCPolicy(BasePolicy):
         from a generator seeded at every call with :data:`DETERMINISTIC_SEED` (or from the observation, with
         ``deterministic_noise="observation"``). With no ``state`` the action is
         then a pure function of the weights and the observation; with one, also of its warm-start plan.
-        ``deterministic=False`` (training) plans with each env's member where Thompson sampling drew one.
+        ``deterministic=False`` (training) plans as :attr:`exploration` says: with ``"thompson"`` each env with its
+        member (in ``state``), drawn anew where ``episode_start`` is true; with ``"none"`` with the whole ensemble.
         """
         if isinstance(observation, dict):
             raise ValueError("MPCPolicy takes flat Box observations; wrap Dict observation envs in FlattenObservation")
@@ -497,7 +508,8 @@ class MPCPolicy(BasePolicy):
             )
         vectorized = obs.shape != obs_shape
         obs = obs.reshape(-1, self.obs_dim)
-        action, next_state = self.plan(obs, state, episode_start, deterministic)  # type: ignore[arg-type]
+        thompson = not deterministic and self.exploration == "thompson"
+        action, next_state = self.plan(obs, state, episode_start, deterministic, thompson)  # type: ignore[arg-type]
         if not vectorized:
             action = action[0]
         return action, next_state

@@ -32,7 +32,7 @@ from stable_baselines3.common.vec_env import VecEnv
 from sb3_psmpc.buffers import LabelChunk, TransitionBuffer, Transitions
 from sb3_psmpc.dynamics import MIN_FIT_TRANSITIONS, check_fit_options
 from sb3_psmpc.planning import cpu_has_native_bf16, resolve_terminal_cost
-from sb3_psmpc.policies import LABEL_WARM_STARTS, ActorPolicy, MPCPolicy, PlanState, zip_member_names
+from sb3_psmpc.policies import EXPLORATIONS, LABEL_WARM_STARTS, ActorPolicy, MPCPolicy, PlanState, zip_member_names
 from sb3_psmpc.rewards import (
     GoalEnvReward,
     get_reward_spec,
@@ -46,7 +46,6 @@ from sb3_psmpc.rewards import (
 __all__ = ["PSMPC", "MPC"]
 
 SelfPSMPC = TypeVar("SelfPSMPC", bound="PSMPC")
-EXPLORATIONS = ("thompson", "none")
 RELABEL_MODES = ("ensemble-mean", "member", "executed", "executed+ensemble-mean", "executed+member")
 LABEL_SOURCES = ("buffer", "actor")
 FINAL_RELABEL_FITS = ("final", "kept")
@@ -511,6 +510,7 @@ class PSMPC(BaseAlgorithm):
                 learning_rate=self.actor_learning_rate, net_arch=actor_net_arch, obs_features=actor_features
             )
         policy_kwargs["plan_with_actor"] = self.plan_with_actor
+        policy_kwargs["exploration"] = self.exploration  # what predict(deterministic=False) plans with
         policy_kwargs.update(user_kwargs)
         n_envs = self.n_envs
         saved_alternation = getattr(self, "_actor_episodes_left", None)  # set by load: resume where it was
@@ -981,7 +981,9 @@ class PSMPC(BaseAlgorithm):
         ``observation`` is what the model's env returns, as for SAC: under ``VecNormalize`` a normalised
         observation, which is un-normalised here with that env's running statistics, because the ensemble, the
         planner and the actor all work on raw states (:meth:`policy.predict <MPCPolicy.predict>` and an exported
-        actor take raw observations).
+        actor take raw observations). With ``deterministic=False`` the planner explores as :attr:`exploration`
+        says: PSMPC plans each env's episode with one member, drawn where ``episode_start`` is true and carried in
+        ``state`` (thread the state through, as for sb3-contrib's recurrent policies).
         """
         if isinstance(observation, dict) and self._goal_layout is not None:
             observation = self._flatten_goal_obs(observation)
@@ -999,6 +1001,9 @@ class PSMPC(BaseAlgorithm):
         if self._act_with == "actor":
             assert self.policy.actor is not None
             return self.policy.actor.predict(observation, state, episode_start, deterministic)
+        # deterministic=False explores as this model does: an exploration set after construction (e.g. "none" on a
+        # loaded PSMPC, as MPC.load suggests) holds here too.
+        self.policy.exploration = self.exploration
         return self.policy.predict(observation, state, episode_start, deterministic)
 
     def _flatten_goal_obs(self, observation: dict[str, np.ndarray]) -> np.ndarray:

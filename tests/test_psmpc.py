@@ -304,6 +304,40 @@ def test_thompson_member_fixed_per_episode(tiny_kwargs) -> None:
     assert state[1][0] == -1  # plain MPC / evaluation plans with the whole ensemble
 
 
+def test_stochastic_predict_explores_as_the_model_does(tiny_kwargs) -> None:
+    """``predict(deterministic=False)`` plans with the episode's Thompson member for PSMPC (so a user's own
+    rollout loop explores as ``learn`` does), with the whole ensemble for MPC and after ``exploration="none"``."""
+    kwargs = {**tiny_kwargs, "ensemble_size": 4, "num_particles": 4}
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, **kwargs)
+    model.learn(60)
+    obs = np.array([[0.3, -0.9, 0.4]], dtype=np.float32)
+    with th.no_grad():  # members that disagree, so that the member planned with shows in the action
+        for j in range(4):
+            model.policy.ensemble.biases[-1][j, 0, 2] += 3.0 * (j - 1.5)
+    _, state = model.predict(obs, episode_start=np.array([True]), deterministic=False)
+    assert state is not None and 0 <= state[1][0] < 4
+    mean, _, elites = state
+
+    def first_action(j: int) -> float:
+        th.manual_seed(123)
+        action, next_state = model.predict(obs, (mean, np.array([j]), elites), np.array([False]), deterministic=False)
+        assert next_state is not None and next_state[1].tolist() == [j]  # the member is kept within the episode
+        return float(action.ravel()[0])
+
+    per_member = [first_action(j) for j in range(4)]
+    assert len(set(per_member)) == 4, per_member
+    th.manual_seed(123)
+    expected, _ = model.policy.plan(obs, (mean, np.array([2]), elites), np.array([False]), thompson=True)
+    assert per_member[2] == pytest.approx(float(expected.ravel()[0]))
+    model.exploration = "none"
+    _, state = model.predict(obs, episode_start=np.array([True]), deterministic=False)
+    assert state is not None and state[1].tolist() == [-1]
+    mpc = MPC("MlpPolicy", "Pendulum-v1", seed=0, **kwargs)
+    mpc.learn(60)
+    _, state = mpc.predict(obs, episode_start=np.array([True]), deterministic=False)
+    assert state is not None and state[1].tolist() == [-1]
+
+
 def test_predict_state_warm_start_and_determinism(tiny_kwargs) -> None:
     model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, **tiny_kwargs)
     model.learn(60)
