@@ -560,6 +560,18 @@ class PSMPC(BaseAlgorithm):
         if len(self._planned_in_episode) != self.env.num_envs:
             self._planned_in_episode = np.zeros(self.env.num_envs, dtype=bool)
         self._check_finite(self._current_obs(), "the env's reset")
+        if self.policy.ensemble.fitted and self.replay_buffer.num_transitions() < MIN_FIT_TRANSITIONS:
+            # A loaded model without its replay buffer: the next refits see only the transitions collected from now
+            # on. If one is due already (the file was saved as an iteration ended, e.g. by a callback that stopped
+            # learn on an episode's last step), there is nothing to fit on: plan with the loaded model for an
+            # iteration first.
+            warnings.warn(
+                "The replay buffer is empty but the model is fitted (loaded without load_replay_buffer()): its next "
+                "refits are on the transitions collected from now on only. Call model.load_replay_buffer(path) "
+                "before learn() to refit on the old data too",
+                stacklevel=2,
+            )
+            self._episodes_since_fit = 0
         callback.on_rollout_start()
         while self.num_timesteps < total_timesteps:
             if self.num_timesteps < self.learning_starts or not self._can_fit():

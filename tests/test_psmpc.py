@@ -189,6 +189,25 @@ def test_a_learn_stopped_by_a_callback_keeps_its_last_transition_and_resumes_fro
     np.testing.assert_array_equal(data.obs[1:], data.next_obs[:-1])
 
 
+def test_a_model_saved_as_a_refit_fell_due_resumes_without_its_buffer(tiny_kwargs, tmp_path) -> None:
+    """SB3's StopTrainingOnMaxEpisodes stops learn on an episode's last step, so the file is saved with a refit
+    due; loaded without its replay buffer, the model plans on for an iteration and then refits on the new data."""
+    from stable_baselines3.common.callbacks import StopTrainingOnMaxEpisodes
+
+    kwargs = {**tiny_kwargs, "learning_starts": 30}
+    model = PSMPC("MlpPolicy", PointEnv(max_steps=40), seed=0, reward_fn=point_reward, **kwargs)
+    model.learn(10_000, callback=StopTrainingOnMaxEpisodes(max_episodes=2))
+    assert model.num_timesteps == 80 and model._refit_due()
+    model.save(tmp_path / "m.zip")
+    loaded = PSMPC.load(tmp_path / "m.zip", env=PointEnv(max_steps=40), custom_objects={"reward_fn": point_reward})
+    fits = loaded._n_updates
+    with pytest.warns(UserWarning, match="replay buffer is empty but the model is fitted"):
+        loaded.learn(39, reset_num_timesteps=False)  # within the first resumed episode: no refit yet
+    assert loaded.num_timesteps == 119 and loaded._n_updates == fits
+    loaded.learn(1, reset_num_timesteps=False)  # that episode's last step: the refit, on its 40 transitions
+    assert loaded._n_updates > fits and loaded.replay_buffer.num_transitions() == 40
+
+
 def test_the_reward_check_runs_again_on_an_env_given_by_load_or_set_env(tiny_kwargs, tmp_path) -> None:
     import warnings
 
