@@ -10,6 +10,7 @@ reset where ``episode_start`` is true, so ``evaluate_policy`` works unchanged.
 from __future__ import annotations
 
 import hashlib
+import os
 import pickle
 import time
 import zipfile
@@ -54,6 +55,41 @@ def zip_member_names(path: Any) -> list[str] | None:
             return archive.namelist()
     except (zipfile.BadZipFile, OSError, ValueError):
         return None
+
+
+def load_policy_file(cls: type[BasePolicy], path: Any, device: th.device | str = "auto") -> BasePolicy:
+    """SB3's ``BasePolicy.load`` of a policy file (``policy.save``, ``PSMPC.export_actor``), whose errors name the
+    file's problem: a model file given instead, another policy's file, a truncated or corrupt file.
+
+    ``th.load`` does not check the CRCs of its zip archive, so a file with flipped bytes in its weights would load
+    as other weights without a word; the archive is checked first.
+    """
+    name = cls.__name__
+    try:
+        if isinstance(path, (str, os.PathLike)) and zipfile.is_zipfile(path):
+            with zipfile.ZipFile(path) as archive:
+                damaged = archive.testzip()
+            if damaged is not None:
+                raise ValueError(
+                    f"Could not load an {name} from {str(path)!r}: the file is corrupt (its member {damaged!r} fails "
+                    "its CRC check)"
+                )
+        return BasePolicy.load.__func__(cls, path, device)  # type: ignore[attr-defined]
+    except (FileNotFoundError, IsADirectoryError, PermissionError):
+        raise
+    except TypeError as error:  # the file's constructor arguments are another class's
+        raise ValueError(
+            f"{str(path)!r} holds no {name} ({error}): a file of model.policy.save is an MPCPolicy "
+            "(MPCPolicy.load), a file of model.export_actor an ActorPolicy (ActorPolicy.load)"
+        ) from error
+    except (RuntimeError, pickle.UnpicklingError, EOFError, KeyError, zipfile.BadZipFile, OSError) as error:
+        names = zip_member_names(path) or []
+        if "data" in names and "policy.pth" in names:
+            raise ValueError(
+                f"{str(path)!r} is a model file (PSMPC.save), not an {name}: load the model with PSMPC.load(path) and "
+                "use model.policy or model.actor, or write the actor alone with model.export_actor"
+            ) from error
+        raise ValueError(f"Could not load an {name} from {str(path)!r}: the file is truncated or corrupt ({error})") from error
 
 
 def _observation_seed(obs: np.ndarray) -> int:
@@ -227,6 +263,12 @@ class MPCPolicy(BasePolicy):
         self.actor: ActorPolicy | None = (
             ActorPolicy(observation_space, action_space, **self.actor_kwargs) if self.actor_kwargs is not None else None
         )
+
+    @classmethod
+    def load(cls, path: str, device: th.device | str = "auto") -> MPCPolicy:  # type: ignore[override]
+        """SB3's ``load`` of a ``policy.save`` file; a model file, another policy's file or a broken file is named as
+        such, not a bare torch error."""
+        return load_policy_file(cls, path, device)  # type: ignore[return-value]
 
     def fit_terminal_cost(self) -> bool | None:
         """Re-solve the terminal cost on the current ensemble: whether its Riccati equation was solved (``None``
@@ -606,19 +648,9 @@ class ActorPolicy(BasePolicy):
 
     @classmethod
     def load(cls, path: str, device: th.device | str = "auto") -> ActorPolicy:  # type: ignore[override]
-        """SB3's ``load``; a model file (``PSMPC.save``) or a broken file is named as such, not a bare torch error."""
-        try:
-            return super().load(path, device)  # type: ignore[return-value]
-        except (RuntimeError, pickle.UnpicklingError, EOFError, KeyError, zipfile.BadZipFile) as error:
-            names = zip_member_names(path) or []
-            if "data" in names and "policy.pth" in names:
-                raise ValueError(
-                    f"{path!r} is a model file (PSMPC.save), not an actor: load the model with PSMPC.load(path) and "
-                    "use model.actor, or write the actor alone with model.export_actor"
-                ) from error
-            raise ValueError(
-                f"Could not load an ActorPolicy from {path!r}: the file is truncated or corrupt ({error})"
-            ) from error
+        """SB3's ``load``; a model file (``PSMPC.save``), another policy's file or a broken file is named as such,
+        not a bare torch error."""
+        return load_policy_file(cls, path, device)  # type: ignore[return-value]
 
     def _feature_dim(self, obs_dim: int) -> int:
         if self._features_fn is None:

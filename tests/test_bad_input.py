@@ -221,11 +221,41 @@ def test_a_model_file_and_an_actor_file_are_told_apart(tiny_kwargs, tmp_path) ->
     model.export_actor(tmp_path / "actor.zip")
     with pytest.raises(ValueError, match=r"single policy saved by torch.*ActorPolicy.load"):
         PSMPC.load(tmp_path / "actor.zip")
-    with pytest.raises(ValueError, match=r"is a model file \(PSMPC.save\), not an actor.*model.actor"):
+    with pytest.raises(ValueError, match=r"is a model file \(PSMPC.save\), not an ActorPolicy.*model.actor"):
         ActorPolicy.load(str(tmp_path / "model.zip"))
     (tmp_path / "half.zip").write_bytes((tmp_path / "actor.zip").read_bytes()[:300])
     with pytest.raises(ValueError, match="Could not load an ActorPolicy.*truncated or corrupt"):
         ActorPolicy.load(str(tmp_path / "half.zip"))
+
+
+def test_a_policy_file_that_is_cut_flipped_or_another_policys_is_named(tiny_kwargs, tmp_path) -> None:
+    from sb3_psmpc.policies import ActorPolicy, MPCPolicy
+
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, distill=True, **tiny_kwargs)
+    model.export_actor(tmp_path / "actor.pt")
+    model.policy.save(str(tmp_path / "mpc.pt"))
+    raw = (tmp_path / "actor.pt").read_bytes()
+    for cut in (len(raw) // 10, len(raw) // 2, len(raw) - 30):  # torch's reader raises OSError on some of these
+        (tmp_path / "cut.pt").write_bytes(raw[:cut])
+        with pytest.raises(ValueError, match="Could not load an ActorPolicy.*truncated or corrupt"):
+            ActorPolicy.load(str(tmp_path / "cut.pt"))
+    # Flipped bytes in the stored weights: th.load alone would load them as other weights.
+    with zipfile.ZipFile(tmp_path / "actor.pt") as archive:
+        weights = max(archive.infolist(), key=lambda item: item.file_size)
+        offset = weights.header_offset + 30 + len(weights.filename.encode()) + len(weights.extra)
+    flipped = bytearray(raw)
+    flipped[offset + 8 : offset + 16] = bytes(b ^ 0xFF for b in flipped[offset + 8 : offset + 16])
+    (tmp_path / "flipped.pt").write_bytes(bytes(flipped))
+    with pytest.raises(ValueError, match=r"Could not load an ActorPolicy.*corrupt .*CRC"):
+        ActorPolicy.load(str(tmp_path / "flipped.pt"))
+    with pytest.raises(ValueError, match=r"holds no ActorPolicy .*model.policy.save is an MPCPolicy"):
+        ActorPolicy.load(str(tmp_path / "mpc.pt"))
+    with pytest.raises(ValueError, match=r"holds no MPCPolicy .*export_actor an ActorPolicy"):
+        MPCPolicy.load(str(tmp_path / "actor.pt"))
+    with pytest.raises(FileNotFoundError):
+        ActorPolicy.load(str(tmp_path / "missing.pt"))
+    assert isinstance(MPCPolicy.load(str(tmp_path / "mpc.pt")), MPCPolicy)  # the right files still load
+    assert isinstance(ActorPolicy.load(str(tmp_path / "actor.pt")), ActorPolicy)
 
 
 def test_unknown_hyperparameter_file_is_named() -> None:
