@@ -165,7 +165,7 @@ def main(argv: list[str] | None = None) -> None:
     this_call = {(spec.env_id, spec.seed) for spec in specs}
     kept = [r for r in read_earlier_results(args.out) if (r.env_id, r.seed) not in this_call]
     new_path = os.path.join(args.out, "results_new.csv")
-    rows = kept + run_many(specs, args.workers, csv_path=new_path)
+    rows = run_many(specs, args.workers, csv_path=new_path, initial_rows=kept)
     write_csv(rows, csv_path)
 
     lat_path = os.path.join(args.out, "latency.csv")

@@ -90,7 +90,7 @@ def main(argv: list[str] | None = None) -> None:
         kept = [r for r in previous if (r.algo, r.env_id, r.seed) in finished]
         os.makedirs(args.out, exist_ok=True)
         new_path = os.path.join(args.out, "results_new.csv")
-        rows = kept + run_many(specs, args.workers, csv_path=new_path)
+        rows = run_many(specs, args.workers, csv_path=new_path, initial_rows=kept)
         write_csv(rows, csv_path)
 
     lines = [summarize(rows), "", "| env | PSMPC target | PSMPC seeds meeting it |", "| --- | --- | --- |"]

@@ -260,7 +260,11 @@ def run_one(spec: RunSpec) -> list[EvalRow]:
 
 
 def run_many(
-    specs: Sequence[RunSpec], workers: int = 2, csv_path: str | None = None, ray_address: str | None = None
+    specs: Sequence[RunSpec],
+    workers: int = 2,
+    csv_path: str | None = None,
+    ray_address: str | None = None,
+    initial_rows: Sequence[EvalRow] = (),
 ) -> list[EvalRow]:
     """Run jobs in a local process pool (``workers=1``: in this process), or as Ray tasks, in the order given.
 
@@ -268,8 +272,10 @@ def run_many(
 
     :param ray_address: a Ray cluster to send the jobs to (``"auto"``, ``"ray://host:10001"``, or ``"local"`` to
         start one on this machine); needs the ``ray`` extra
+    :param initial_rows: rows of runs an earlier call finished, returned ahead of the new ones and written with
+        every rewrite of ``csv_path``: a resumed sweep that is cut short again must not lose them
     """
-    rows: list[EvalRow] = []
+    rows: list[EvalRow] = list(initial_rows)
 
     def done(job_rows: list[EvalRow]) -> None:
         rows.extend(job_rows)

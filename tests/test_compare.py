@@ -150,6 +150,37 @@ def test_read_earlier_results_keeps_a_cut_short_calls_runs(tmp_path) -> None:
     assert read_earlier_results(str(tmp_path / "missing")) == []
 
 
+def test_a_sweep_cut_short_twice_keeps_the_first_sweeps_finished_runs(tmp_path, monkeypatch) -> None:
+    """The benchmark scripts resume a cut-short sweep; the resumed sweep rewrote results_new.csv with its own runs
+    only, so when it was cut short too the first sweep's finished runs were gone from disk (and would be re-run)."""
+    import pathlib
+
+    import sb3_psmpc.compare as compare
+
+    monkeypatch.syspath_prepend(str(pathlib.Path(__file__).parent.parent / "benchmarks"))
+    import sample_efficiency
+
+    started: list[int] = []
+
+    def one_run_then_cut(spec: RunSpec) -> list:
+        if len(started) == 1:
+            raise KeyboardInterrupt("the sweep is cut short")  # Ctrl-C, a job's time limit
+        started.append(spec.seed)
+        return [compare.EvalRow(spec.algo, spec.env_id, spec.seed, spec.budget, 1.0, -100.0 - spec.seed, 1.0)]
+
+    monkeypatch.setattr(compare, "run_one", one_run_then_cut)
+    argv = ["--algos", "psmpc", "--envs", "Pendulum-v1", "--seeds", "0", "1", "2", "--workers", "1", "--out", str(tmp_path)]
+    for _ in range(2):
+        started.clear()
+        with pytest.raises(KeyboardInterrupt):
+            sample_efficiency.main(argv)
+    assert sorted(r.seed for r in compare.read_earlier_results(str(tmp_path))) == [0, 1]
+    started.clear()
+    sample_efficiency.main(argv)
+    assert started == [2]  # only the run not finished yet
+    assert sorted(r.seed for r in compare.read_csv(str(tmp_path / "results.csv"))) == [0, 1, 2]
+
+
 def test_quickstart_extra_installs_what_the_main_job_uses() -> None:
     """The README's first command installs only the ``plots`` extra and runs ``python -m sb3_psmpc``, which writes
     TensorBoard logs (``--log-dir``) and PNG curves: a fresh machine failed with SB3's "tensorboard is not
