@@ -158,7 +158,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = parser.parse_args(argv)
 
     rng = np.random.default_rng(args.seed)
-    env = gym.make(POINT_MASS_ID)
+    # The registered env truncates at 200 steps: a longer --horizon needs a longer episode to run at all.
+    env = gym.make(POINT_MASS_ID, max_episode_steps=max(200, args.horizon))
     point_mass = cast(PointMassEnv, env.unwrapped)
     true_a, true_b = point_mass.discrete_system()
 
@@ -212,7 +213,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "error_b": err_b,
         "relative_error_a": rel_a,
         "relative_error_b": rel_b,
-        "results": {ro.name: {"settling_time": ro.settling_time, "final_error": ro.final_error} for ro in rollouts},
+        "results": {
+            ro.name: {"settling_time": ro.settling_time, "final_error": ro.final_error, "steps": len(ro.forces)}
+            for ro in rollouts
+        },
         "out": args.out,
     }
 

@@ -240,6 +240,10 @@ def test_lqr_vs_pid_example_runs(tmp_path: Path) -> None:
     assert result["error_a"] < 0.02 and result["error_b"] < 0.02
     lqr = result["results"]["LQR (learned A', B')"]
     assert lqr["final_error"] < 0.02 and lqr["settling_time"] is not None
+    assert [r["steps"] for r in result["results"].values()] == [80, 80]
+    # A horizon past the registered env's 200-step limit is run in full, not cut at 200 steps.
+    longer = example.main(["--out", str(out), "--data-steps", "400", "--horizon", "260"])
+    assert [r["steps"] for r in longer["results"].values()] == [260, 260]
 
 
 def test_bandit_example_runs(tmp_path: Path) -> None:
