@@ -46,6 +46,21 @@ from sb3_psmpc.rewards import (
 __all__ = ["PSMPC", "MPC"]
 
 SelfPSMPC = TypeVar("SelfPSMPC", bound="PSMPC")
+#: Settings that count something, and their least value (checked by the constructor and by load).
+_COUNT_SETTINGS = {
+    "ensemble_size": 1,
+    "horizon": 1,
+    "population_size": 1,
+    "cem_iterations": 1,
+    "num_particles": 1,
+    "batch_size": 1,
+    "model_epochs": 1,
+    "actor_episodes_per_iter": 0,
+    "actor_epochs": 1,
+    "actor_batch_size": 1,
+    "label_states_per_iter": 0,
+    "label_max_age": 1,
+}
 RELABEL_MODES = ("ensemble-mean", "member", "executed", "executed+ensemble-mean", "executed+member")
 LABEL_SOURCES = ("buffer", "actor")
 FINAL_RELABEL_FITS = ("final", "kept")
@@ -281,31 +296,6 @@ class PSMPC(BaseAlgorithm):
             support_multi_env=True,
             seed=seed,
         )
-        if isinstance(train_freq, bool) or not isinstance(train_freq, (int, np.integer)) or train_freq < 1:
-            raise ValueError(f"train_freq counts episodes between refits and must be an int >= 1, got {train_freq!r}")
-        if isinstance(learning_starts, bool) or not isinstance(learning_starts, (int, np.integer)) or learning_starts < 0:
-            raise ValueError(
-                f"learning_starts must be an int >= 0 (random env steps before planning), got {learning_starts!r}"
-            )
-        for name, value, least in (
-            ("ensemble_size", ensemble_size, 1),
-            ("horizon", horizon, 1),
-            ("population_size", population_size, 1),
-            ("cem_iterations", cem_iterations, 1),
-            ("num_particles", num_particles, 1),
-            ("batch_size", batch_size, 1),
-            ("model_epochs", model_epochs, 1),
-            ("actor_episodes_per_iter", actor_episodes_per_iter, 0),
-            ("actor_epochs", actor_epochs, 1),
-            ("actor_batch_size", actor_batch_size, 1),
-            ("label_states_per_iter", label_states_per_iter, 0),
-            ("label_max_age", 1 if label_max_age is None else label_max_age, 1),
-        ):
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
-                raise ValueError(f"{name} must be an int >= {least}, got {value!r}")
-        if exploration not in EXPLORATIONS:
-            raise ValueError(f"exploration must be one of {EXPLORATIONS}, got {exploration!r}")
-        check_fit_options(model_loss, model_selection, holdout_ratio, patience, "model_loss", "model_selection")
         self.ensemble_size = ensemble_size
         self.horizon = horizon
         self.population_size = population_size
@@ -335,15 +325,6 @@ class PSMPC(BaseAlgorithm):
         self.terminal_cost = terminal_cost
         self.learn_reward = learn_reward
         self.planning_dtype = planning_dtype
-        if relabel not in RELABEL_MODES:
-            raise ValueError(f"relabel must be one of {RELABEL_MODES}, got {relabel!r}")
-        if not (isinstance(actor_learning_rate, (int, float)) and actor_learning_rate > 0):
-            raise ValueError(f"actor_learning_rate must be a number > 0, got {actor_learning_rate!r}")
-        if distill and label_states_per_iter == 0 and not relabel.startswith("executed"):
-            raise ValueError(
-                f"label_states_per_iter=0 with relabel={relabel!r} gives the actor no labels: label some states, or "
-                "use relabel='executed' (the planner's executed actions)"
-            )
         self.distill = distill
         self.actor_episodes_per_iter = actor_episodes_per_iter
         self.actor_epochs = actor_epochs
@@ -352,29 +333,13 @@ class PSMPC(BaseAlgorithm):
         self.label_states_per_iter = label_states_per_iter
         self.relabel = relabel
         self.label_max_age = label_max_age
-        if label_from not in LABEL_SOURCES:
-            raise ValueError(f"label_from must be one of {LABEL_SOURCES}, got {label_from!r}")
         self.label_from = label_from
-        if label_warm_start not in LABEL_WARM_STARTS:
-            raise ValueError(f"label_warm_start must be one of {LABEL_WARM_STARTS}, got {label_warm_start!r}")
         self.label_warm_start = label_warm_start
         self.plan_with_actor = plan_with_actor  # MPCPolicy checks that there is an actor to plan with
-        if isinstance(final_relabel_states, bool) or not isinstance(final_relabel_states, (int, np.integer)):
-            raise ValueError(f"final_relabel_states must be an int >= 0, got {final_relabel_states!r}")
-        if final_relabel_states < 0 or (final_relabel_states > 0 and not distill):
-            raise ValueError(
-                f"final_relabel_states={final_relabel_states} relabels states for the actor: it must be >= 0, and > 0 "
-                "only with distill=True"
-            )
         self.final_relabel_states = final_relabel_states
-        if final_relabel_fit not in FINAL_RELABEL_FITS:
-            raise ValueError(f"final_relabel_fit must be one of {FINAL_RELABEL_FITS}, got {final_relabel_fit!r}")
         self.final_relabel_fit = final_relabel_fit
-        if not isinstance(final_fresh_actor, (bool, np.bool_)) or (final_fresh_actor and not distill):
-            raise ValueError(
-                "final_fresh_actor fits a new actor at the end of learn: it must be a bool, and True only with "
-                f"distill=True, got {final_fresh_actor!r}"
-            )
+        self.final_fresh_actor = final_fresh_actor
+        self._check_settings()
         self.final_fresh_actor = bool(final_fresh_actor)
         self._act_with = "planner"
         # D' (labelled states, in chunks tagged by the actor fit they were made before) and the DAgger states of
@@ -446,7 +411,58 @@ class PSMPC(BaseAlgorithm):
                 f"({n}, {obs.shape[1]}) and actions ({n}, {act.shape[1]}) it returned {shape}, expected ({n},)"
             )
 
+    def _check_settings(self) -> None:
+        """The constructor's checks of its settings, run again by :meth:`load` on the ones it is given: a value the
+        constructor refuses (``label_max_age=0``, ``actor_epochs=0``, ...) must not slip in through ``load``."""
+        if isinstance(self.train_freq, bool) or not isinstance(self.train_freq, (int, np.integer)) or self.train_freq < 1:
+            raise ValueError(f"train_freq counts episodes between refits and must be an int >= 1, got {self.train_freq!r}")
+        starts = self.learning_starts
+        if isinstance(starts, bool) or not isinstance(starts, (int, np.integer)) or starts < 0:
+            raise ValueError(f"learning_starts must be an int >= 0 (random env steps before planning), got {starts!r}")
+        for name, least in _COUNT_SETTINGS.items():
+            value = getattr(self, name)
+            if name == "label_max_age" and value is None:
+                continue  # labels never age
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
+                raise ValueError(f"{name} must be an int >= {least}, got {value!r}")
+        if self.exploration not in EXPLORATIONS:
+            raise ValueError(f"exploration must be one of {EXPLORATIONS}, got {self.exploration!r}")
+        check_fit_options(
+            self.model_loss, self.model_selection, self.holdout_ratio, self.patience, "model_loss", "model_selection"
+        )
+        if self.relabel not in RELABEL_MODES:
+            raise ValueError(f"relabel must be one of {RELABEL_MODES}, got {self.relabel!r}")
+        if not (isinstance(self.actor_learning_rate, (int, float)) and self.actor_learning_rate > 0):
+            raise ValueError(f"actor_learning_rate must be a number > 0, got {self.actor_learning_rate!r}")
+        if self.distill and self.label_states_per_iter == 0 and not self.relabel.startswith("executed"):
+            raise ValueError(
+                f"label_states_per_iter=0 with relabel={self.relabel!r} gives the actor no labels: label some states, or "
+                "use relabel='executed' (the planner's executed actions)"
+            )
+        if self.label_from not in LABEL_SOURCES:
+            raise ValueError(f"label_from must be one of {LABEL_SOURCES}, got {self.label_from!r}")
+        if self.label_warm_start not in LABEL_WARM_STARTS:
+            raise ValueError(f"label_warm_start must be one of {LABEL_WARM_STARTS}, got {self.label_warm_start!r}")
+        final_states = self.final_relabel_states
+        if isinstance(final_states, bool) or not isinstance(final_states, (int, np.integer)):
+            raise ValueError(f"final_relabel_states must be an int >= 0, got {final_states!r}")
+        if final_states < 0 or (final_states > 0 and not self.distill):
+            raise ValueError(
+                f"final_relabel_states={final_states} relabels states for the actor: it must be >= 0, and > 0 "
+                "only with distill=True"
+            )
+        if self.final_relabel_fit not in FINAL_RELABEL_FITS:
+            raise ValueError(f"final_relabel_fit must be one of {FINAL_RELABEL_FITS}, got {self.final_relabel_fit!r}")
+        fresh = self.final_fresh_actor
+        if not isinstance(fresh, (bool, np.bool_)) or (fresh and not self.distill):
+            raise ValueError(
+                "final_fresh_actor fits a new actor at the end of learn: it must be a bool, and True only with "
+                f"distill=True, got {fresh!r}"
+            )
+
     def _setup_model(self) -> None:
+        # Again here for load: SB3 writes its keyword arguments into __dict__, past the constructor's checks.
+        self._check_settings()
         if not self._custom_logger:
             # A logger that writes nothing, so that the fits a model offers outside learn() (refit_actor,
             # relabel_with_final_planner on a loaded model) can record; _setup_learn replaces it with the real one.
@@ -1195,6 +1211,8 @@ class PSMPC(BaseAlgorithm):
             cast(io.IOBase, path).seek(rewind)
         act_with = kwargs.pop("act_with", None)  # a property: SB3 would write it into __dict__, unread
         model = super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
+        if kwargs:
+            model._check_settings()  # SB3 writes load's keyword arguments into __dict__, past the constructor's checks
         if act_with is not None:
             model.act_with = act_with
         if env is not None:

@@ -461,3 +461,29 @@ def test_a_replay_buffer_of_another_env_or_n_envs_is_refused(tiny_kwargs, tmp_pa
     same = PSMPC("MlpPolicy", "Pendulum-v1", **tiny_kwargs)
     same.load_replay_buffer(tmp_path / "buffer")
     assert same.replay_buffer.num_transitions() == 60
+
+
+def test_load_refuses_the_settings_the_constructor_refuses(saved_model) -> None:
+    """SB3's load writes its keyword arguments into the model past the constructor: label_max_age=0 then dropped
+    every label without a word, actor_episodes_per_iter=-1 made a refit due at every step."""
+    for bad, message in (
+        ({"label_max_age": 0}, "label_max_age must be an int >= 1, got 0"),
+        ({"actor_episodes_per_iter": -1}, "actor_episodes_per_iter must be an int >= 0, got -1"),
+        ({"actor_epochs": 0}, "actor_epochs must be an int >= 1, got 0"),
+        ({"relabel": "all"}, "relabel must be one of"),
+        ({"final_fresh_actor": True}, "True only with distill=True"),  # the saved model does not distil
+    ):
+        with pytest.raises(ValueError, match=message):
+            PSMPC.load(saved_model, env="Pendulum-v1", **bad)
+    assert PSMPC.load(saved_model, env="Pendulum-v1", actor_epochs=3).actor_epochs == 3
+
+
+def test_distillation_refuses_an_action_dim_with_equal_bounds() -> None:
+    """The actor rescales actions by the bounds' range: a dim with low == high made its labels NaN and crashed the
+    first actor fit; the planner alone handles such a dim."""
+    env = SpaceEnv(
+        spaces.Box(-1, 1, (2,), np.float32), spaces.Box(np.array([-2.0, 1.5]), np.array([1.0, 1.5]), dtype=np.float32)
+    )
+    with pytest.raises(ValueError, match=r"dims \[1\] .* have low == high"):
+        PSMPC("MlpPolicy", env, reward_fn=point_reward, distill=True)
+    PSMPC("MlpPolicy", env, reward_fn=point_reward)  # no actor: accepted
