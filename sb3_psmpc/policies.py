@@ -596,6 +596,13 @@ class ActorPolicy(BasePolicy):
     ) -> None:
         super().__init__(observation_space, action_space)
         assert isinstance(observation_space, spaces.Box) and isinstance(action_space, spaces.Box)
+        fixed = np.flatnonzero(~(np.asarray(action_space.high) > np.asarray(action_space.low))).tolist()
+        if fixed:
+            # The Gaussian lives in actions rescaled to [-1, 1] by the bounds' range: a zero range has no such scale.
+            raise ValueError(
+                f"The actor needs low < high in every action dim; dims {fixed} of {action_space} have low == high (a "
+                "fixed action): drop them from the env's action space (a wrapper) to distil, or plan without distill"
+            )
         activations = {"relu": th.nn.ReLU, "silu": th.nn.SiLU, "tanh": th.nn.Tanh, "elu": th.nn.ELU}
         if activation not in activations:
             raise ValueError(f"Unknown activation {activation!r}; choose one of {sorted(activations)}")
