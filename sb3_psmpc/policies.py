@@ -693,7 +693,9 @@ class ActorPolicy(BasePolicy):
         return self.action_low + (unit.clamp(-1.0, 1.0) + 1.0) * (self.action_high - self.action_low) / 2.0
 
     def log_prob(self, obs: th.Tensor, action: th.Tensor) -> th.Tensor:
-        """``log p(u | x)`` of env-scale actions, summed over action dims, shape ``(N,)``."""
+        """``log p(u | x)`` of env-scale actions ``u``, summed over action dims, shape ``(N,)``: the density of the
+        Gaussian in actions rescaled to ``[-1, 1]``, so it differs from a density over env-scale actions by the
+        constant ``sum(log((high - low) / 2))`` (the Eq. 7 NLL logged as ``train/actor_nll`` too; gradients agree)."""
         return self._log_prob_of_inputs(self._inputs(obs), action)
 
     def _log_prob_of_inputs(self, inputs: th.Tensor, action: th.Tensor) -> th.Tensor:
