@@ -404,7 +404,7 @@ class ProbabilisticEnsemble(nn.Module):
         epochs: int = 50,
         batch_size: int = 256,
         learning_rate: float = 1e-3,
-        weight_decay: float = 5e-5,
+        weight_decay: float | None = None,
         holdout_ratio: float = 0.1,
         patience: int = 5,
         loss_type: str = "nll",
@@ -425,6 +425,8 @@ class ProbabilisticEnsemble(nn.Module):
         :param next_obs: ``(N, obs_dim)``; the target is ``next_obs - obs`` (Eq. 1)
         :param rewards: ``(N,)``; required when the ensemble learns the reward
         :param optimizer: optimizer over this module's parameters, kept by the caller across refits
+        :param weight_decay: Adam's L2 weight decay for this fit; ``None``: the given optimizer's own (5e-5 for a
+            new one)
         :param epochs: maximum passes over the training split
         :param holdout_ratio: fraction of transitions held out for validation and early stopping
         :param patience: epochs without a >1% holdout improvement of any member before stopping
@@ -481,9 +483,15 @@ class ProbabilisticEnsemble(nn.Module):
             member_rows = th.arange(n_train, device=device).unsqueeze(0).repeat(self.ensemble_size, 1)
 
         if optimizer is None:
-            optimizer = th.optim.Adam(self.parameters(), lr=learning_rate, weight_decay=weight_decay)
+            optimizer = th.optim.Adam(
+                self.parameters(), lr=learning_rate, weight_decay=5e-5 if weight_decay is None else weight_decay
+            )
         for group in optimizer.param_groups:
+            # A given optimizer (the policy's, with its Adam moments, restored on load) takes this fit's rate and
+            # weight decay, not the ones it was built (or saved) with.
             group["lr"] = learning_rate
+            if weight_decay is not None:
+                group["weight_decay"] = weight_decay
 
         def holdout_scores() -> th.Tensor:
             """Per-member holdout score that early stopping and best-epoch selection minimise."""

@@ -780,6 +780,7 @@ class PSMPC(BaseAlgorithm):
             epochs=self.model_epochs,
             batch_size=self.batch_size,
             learning_rate=learning_rate,
+            weight_decay=self.weight_decay,
             holdout_ratio=self.holdout_ratio,
             patience=self.patience,
             loss_type=self.model_loss,

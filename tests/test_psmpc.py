@@ -532,6 +532,22 @@ def test_save_load_roundtrip_identical_actions_and_continue(tiny_kwargs, tmp_pat
     assert loaded.num_timesteps == 350
 
 
+def test_each_refit_uses_the_models_weight_decay_also_after_load(tiny_kwargs, tmp_path) -> None:
+    """The Adam of the policy (restored on load, with its moments) kept the weight decay it was built with:
+    PSMPC.load(path, weight_decay=0.0) reported 0.0 and refitted with the saved 5e-5."""
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, weight_decay=5e-5, **tiny_kwargs)
+    model.learn(60)
+    model.save(tmp_path / "m.zip")
+    loaded = PSMPC.load(tmp_path / "m.zip", env="Pendulum-v1", weight_decay=0.0)
+    fits = loaded._n_updates
+    loaded.learn(200, reset_num_timesteps=False)  # the episode's end refits
+    assert loaded._n_updates > fits
+    assert [group["weight_decay"] for group in loaded.policy.model_optimizer.param_groups] == [0.0]
+    model.weight_decay = 1e-3  # set on the model: the next refit uses it
+    model.learn(200, reset_num_timesteps=False)
+    assert [group["weight_decay"] for group in model.policy.model_optimizer.param_groups] == [1e-3]
+
+
 def test_planner_options_of_policy_kwargs_survive_save_load(tiny_kwargs, tmp_path) -> None:
     """risk_aversion and iCEM's act_on reach the evaluator and optimizer, and a loaded model plans with them."""
     tiny_kwargs["policy_kwargs"].update(risk_aversion=0.5, optimizer_kwargs={"act_on": "elite-mean", "beta": 1.0})
