@@ -84,6 +84,17 @@ class TransitionBuffer(ReplayBuffer):
         self.lost[self.pos] = False if lost is None else lost  # the row super().add fills, before pos moves on
         super().add(obs, next_obs, action, reward, done, infos)
 
+    def close_episodes(self) -> None:
+        """End every env's stored episode at its newest row, as a truncation (``dones`` and ``timeouts`` set): the env
+        was reset under a running episode (a new ``learn``), so the next row starts another one. The transition
+        itself stays non-terminal; a row that already ends an episode is left as it is."""
+        if self.size() == 0:
+            return
+        newest = (self.pos - 1) % self.buffer_size
+        running = self.dones[newest] < 0.5
+        self.timeouts[newest, running] = 1.0
+        self.dones[newest, running] = 1.0
+
     def num_transitions(self) -> int:
         """Transitions the model can be fitted on (lost ones excluded)."""
         return self.size() * self.n_envs - int(self.lost[: self.size()].sum())

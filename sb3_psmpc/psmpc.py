@@ -564,9 +564,14 @@ class PSMPC(BaseAlgorithm):
         """
         if self.env is None:  # SB3's _setup_learn would only assert
             raise ValueError("You must set the environment before calling learn(): PSMPC.load(path, env=...) or set_env(env)")
+        env_resets = reset_num_timesteps or self._last_obs is None  # what SB3's _setup_learn does below
         total_timesteps, callback = self._setup_learn(
             total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
         )
+        if env_resets:
+            # The episode stored last was cut by that reset: mark its end, or recent_episodes (the final
+            # relabelling) would join it to the next one.
+            self.replay_buffer.close_episodes()
         callback.on_training_start(locals(), globals())
         assert self.env is not None
         if self._plan_state is None or len(self._plan_state[0]) != self.env.num_envs:

@@ -208,6 +208,20 @@ def test_a_model_saved_as_a_refit_fell_due_resumes_without_its_buffer(tiny_kwarg
     assert loaded._n_updates > fits and loaded.replay_buffer.num_transitions() == 40
 
 
+def test_an_episode_cut_by_a_new_learns_env_reset_ends_there_in_the_buffer(tiny_kwargs) -> None:
+    """learn() with reset_num_timesteps=True (SB3's default) resets the env under a running episode; the buffer
+    kept no boundary there, so recent_episodes (the final relabelling's states) joined the two episodes."""
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, **tiny_kwargs)  # 200-step episodes
+    model.learn(6)
+    model.learn(4)
+    episodes = model.replay_buffer.recent_episodes(100)
+    assert [len(episode) for episode in episodes] == [6, 4]
+    data = model.replay_buffer.all_transitions()
+    assert not data.terminated.any()  # cut, not terminated: the model still learns those transitions as non-terminal
+    model.learn(5, reset_num_timesteps=False)  # no reset: the episode goes on
+    assert [len(episode) for episode in model.replay_buffer.recent_episodes(100)] == [6, 9]
+
+
 def test_the_reward_check_runs_again_on_an_env_given_by_load_or_set_env(tiny_kwargs, tmp_path) -> None:
     import warnings
 
