@@ -412,8 +412,9 @@ class PSMPC(BaseAlgorithm):
             )
 
     def _check_settings(self) -> None:
-        """The constructor's checks of its settings, run again by :meth:`load` on the ones it is given: a value the
-        constructor refuses (``label_max_age=0``, ``actor_epochs=0``, ...) must not slip in through ``load``."""
+        """The constructor's checks of its settings, run again by ``_setup_model``, which :meth:`load` calls after
+        writing its keyword arguments: a value the constructor refuses (``label_max_age=0``, ``actor_epochs=0``, ...)
+        must not slip in through ``load``."""
         if isinstance(self.train_freq, bool) or not isinstance(self.train_freq, (int, np.integer)) or self.train_freq < 1:
             raise ValueError(f"train_freq counts episodes between refits and must be an int >= 1, got {self.train_freq!r}")
         starts = self.learning_starts
