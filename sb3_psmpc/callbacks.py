@@ -17,9 +17,9 @@ __all__ = ["ActorEvalCallback"]
 class ActorEvalCallback(EvalCallback):
     """SB3's ``EvalCallback`` that also evaluates the distilled actor of a ``PSMPC(distill=True)`` model.
 
-    At each evaluation the actor alone (``model.actor``) plays the same number of deterministic episodes on the
-    eval env; its mean return is logged as ``eval/actor_mean_reward`` beside SB3's ``eval/mean_reward`` (the
-    planner's, or whatever ``model.act_with`` selects) and kept in :attr:`actor_results`.
+    At each evaluation the actor alone (``model.actor``) plays the same number of episodes on the eval env, with the
+    callback's ``deterministic`` setting; its mean return is logged as ``eval/actor_mean_reward`` beside SB3's
+    ``eval/mean_reward`` (the planner's, or whatever ``model.act_with`` selects) and kept in :attr:`actor_results`.
 
     Takes the arguments of :class:`~stable_baselines3.common.callbacks.EvalCallback`.
     """

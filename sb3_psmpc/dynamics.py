@@ -416,9 +416,10 @@ class ProbabilisticEnsemble(nn.Module):
     ) -> FitReport:
         """Fit all members on the transitions, with a held-out split and early stopping.
 
-        Each member trains on its own bootstrap resample of the training split (epistemic diversity beyond
-        random initialisation); all members step together, one batched forward/backward per minibatch.
-        Early stopping keeps, per member, the weights of its best holdout MSE epoch.
+        With ``bootstrap`` (and M > 1) each member trains on its own bootstrap resample of the training split
+        (epistemic diversity beyond random initialisation); all members step together, one batched forward/backward
+        per minibatch. Early stopping keeps, per member, the weights of its best holdout epoch by ``selection``
+        (MSE by default).
 
         :param obs: ``(N, obs_dim)`` raw observations
         :param actions: ``(N, action_dim)``

@@ -569,7 +569,7 @@ class ICEMOptimizer:
     :param num_elites: elites per iteration
     :param iterations: iterations per planning call
     :param beta: exponent of the noise spectrum ``1/f^beta`` along time (iCEM: 2-3 for most tasks)
-    :param population_decay: the population of iteration ``i`` is ``population_size * decay^-i`` (at least ``2 K``)
+    :param population_decay: the population of iteration ``i`` is ``population_size * decay^-i`` (at least ``2 * num_elites``)
     :param keep_elites_fraction: fraction of elites carried to the next iteration, and shifted to the next call
     :param alpha: momentum of the mean/std refit
     :param init_std: initial std as a fraction of the half-range of the action bounds
