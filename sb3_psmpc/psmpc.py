@@ -1218,8 +1218,6 @@ class PSMPC(BaseAlgorithm):
             cast(io.IOBase, path).seek(rewind)
         act_with = kwargs.pop("act_with", None)  # a property: SB3 would write it into __dict__, unread
         model = super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
-        if kwargs:
-            model._check_settings()  # SB3 writes load's keyword arguments into __dict__, past the constructor's checks
         if act_with is not None:
             model.act_with = act_with
         if env is not None:
