@@ -61,6 +61,13 @@ _COUNT_SETTINGS = {
     "label_states_per_iter": 0,
     "label_max_age": 1,
 }
+
+
+def _is_count(value: Any, least: int) -> bool:
+    """Whether ``value`` is an int (not a bool) of at least ``least``."""
+    return not isinstance(value, bool) and isinstance(value, (int, np.integer)) and bool(value >= least)
+
+
 RELABEL_MODES = ("ensemble-mean", "member", "executed", "executed+ensemble-mean", "executed+member")
 LABEL_SOURCES = ("buffer", "actor")
 FINAL_RELABEL_FITS = ("final", "kept")
@@ -415,16 +422,17 @@ class PSMPC(BaseAlgorithm):
         """The constructor's checks of its settings, run again by ``_setup_model``, which :meth:`load` calls after
         writing its keyword arguments: a value the constructor refuses (``label_max_age=0``, ``actor_epochs=0``, ...)
         must not slip in through ``load``."""
-        if isinstance(self.train_freq, bool) or not isinstance(self.train_freq, (int, np.integer)) or self.train_freq < 1:
+        if not _is_count(self.train_freq, 1):
             raise ValueError(f"train_freq counts episodes between refits and must be an int >= 1, got {self.train_freq!r}")
-        starts = self.learning_starts
-        if isinstance(starts, bool) or not isinstance(starts, (int, np.integer)) or starts < 0:
-            raise ValueError(f"learning_starts must be an int >= 0 (random env steps before planning), got {starts!r}")
+        if not _is_count(self.learning_starts, 0):
+            raise ValueError(
+                f"learning_starts must be an int >= 0 (random env steps before planning), got {self.learning_starts!r}"
+            )
         for name, least in _COUNT_SETTINGS.items():
             value = getattr(self, name)
             if name == "label_max_age" and value is None:
                 continue  # labels never age
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
+            if not _is_count(value, least):
                 raise ValueError(f"{name} must be an int >= {least}, got {value!r}")
         if self.exploration not in EXPLORATIONS:
             raise ValueError(f"exploration must be one of {EXPLORATIONS}, got {self.exploration!r}")
@@ -565,11 +573,11 @@ class PSMPC(BaseAlgorithm):
         """
         if self.env is None:  # SB3's _setup_learn would only assert
             raise ValueError("You must set the environment before calling learn(): PSMPC.load(path, env=...) or set_env(env)")
-        env_resets = reset_num_timesteps or self._last_obs is None  # what SB3's _setup_learn does below
+        obs_before = self._last_obs
         total_timesteps, callback = self._setup_learn(
             total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
         )
-        if env_resets:
+        if self._last_obs is not obs_before:  # _setup_learn reset the env
             # The episode stored last was cut by that reset: mark its end, or recent_episodes (the final
             # relabelling) would join it to the next one.
             self.replay_buffer.close_episodes()
