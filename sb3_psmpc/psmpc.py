@@ -1105,10 +1105,10 @@ class PSMPC(BaseAlgorithm):
     ) -> None:
         """SB3's ``set_parameters``, which also lets ``load(..., terminal_cost=...)`` add or drop a terminal cost.
 
-        A terminal cost holds no trained weights, only its set point and the cost-to-go solved from the model: a
-        file saved without one gets a fresh one, solved here on the loaded ensemble; a file's cost is dropped when
-        the model being loaded into has none. Every other missing or unexpected weight still fails
-        ``exact_match``.
+        A terminal cost holds no trained weights, only its set point and the cost-to-go solved from the model. So
+        the model's own cost (the one given to ``load``, or the file's own spec) is kept and solved here on the
+        loaded ensemble, whatever the file holds; a file's cost is dropped when the model being loaded into has
+        none. Every other missing or unexpected weight still fails ``exact_match``.
         """
         if isinstance(load_path_or_dict, dict):
             params = dict(load_path_or_dict)
@@ -1121,9 +1121,13 @@ class PSMPC(BaseAlgorithm):
             saved_keys = [key for key in policy_params if key.startswith(prefix)]
             if self.policy.terminal_cost is None and saved_keys:
                 policy_params = {key: value for key, value in policy_params.items() if not key.startswith(prefix)}
-            elif self.policy.terminal_cost is not None and not saved_keys:
+            elif self.policy.terminal_cost is not None:
+                # The file's set point and cost-to-go belong to the spec it was saved with, which load(...,
+                # terminal_cost=...) may have replaced: build the model's own and solve it on the loaded ensemble
+                # (the same P for an unchanged spec: it is a function of the ensemble and the spec).
+                kept = {key: value for key, value in policy_params.items() if not key.startswith(prefix)}
                 fresh = {prefix + key: value for key, value in self.policy.terminal_cost.state_dict().items()}
-                policy_params = {**policy_params, **fresh}
+                policy_params = {**kept, **fresh}
                 solve_terminal_cost = True
             params["policy"] = policy_params
         super().set_parameters(params, exact_match=exact_match, device=device)
