@@ -186,9 +186,12 @@ class ProbabilisticEnsemble(nn.Module):
 
     def _load_from_state_dict(self, state_dict: dict[str, Any], prefix: str, *args: Any, **kwargs: Any) -> None:
         # Saves made before the target normaliser existed trained on raw targets: mean 0 / std 1 is exactly that
-        # model, so they load unchanged instead of failing as "corrupt" (every other key stays required).
-        for name, value in (("target_mean", 0.0), ("target_std", 1.0), ("learns_variance", True)):
-            state_dict.setdefault(prefix + name, th.full_like(getattr(self, name), value))
+        # model, so they load unchanged instead of failing as "corrupt" (every other key stays required). Only a dict
+        # that holds this ensemble at all is such a save: a partial one (set_parameters(exact_match=False) with the
+        # actor's weights alone) must leave the fitted normaliser as it is.
+        if prefix + "input_mean" in state_dict:
+            for name, value in (("target_mean", 0.0), ("target_std", 1.0), ("learns_variance", True)):
+                state_dict.setdefault(prefix + name, th.full_like(getattr(self, name), value))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def _init_weight(self, fan_in: int, fan_out: int) -> th.Tensor:

@@ -159,6 +159,37 @@ def test_terminal_cost_is_re_solved_after_every_refit_and_survives_save_load(tin
     assert np.array_equal(added.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
 
 
+def test_load_with_another_terminal_cost_plans_with_that_cost_not_the_files(tiny_kwargs, tmp_path) -> None:
+    saved_spec = dict(state_cost=[1.0, 1.0, 0.1], action_cost=0.1, weight=0.3, set_point_obs=[1.0, 0.0, 0.0])
+    new_spec = dict(state_cost=[1.0, 1.0, 0.1], action_cost=0.1, weight=3.0, set_point_obs=[-1.0, 0.0, 0.0])
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, terminal_cost=saved_spec, **tiny_kwargs)
+    model.learn(250)
+    model.save(tmp_path / "cost")
+    loaded = PSMPC.load(tmp_path / "cost", terminal_cost=new_spec)
+    # What a model built with the new spec and given the file's weights plans with.
+    built = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, terminal_cost=new_spec, **tiny_kwargs)
+    built.policy.ensemble.load_state_dict(model.policy.ensemble.state_dict())
+    assert built.policy.fit_terminal_cost()
+    cost, expected = loaded.policy.terminal_cost, built.policy.terminal_cost
+    assert cost is not None and expected is not None
+    assert cost.set_point.tolist() == [-1.0, 0.0, 0.0]  # the file's [1, 0, 0] before the fix
+    th.testing.assert_close(cost.cost_matrix, expected.cost_matrix)
+    assert bool(cost.solved)
+
+
+def test_setting_the_actors_weights_alone_leaves_the_fitted_model_as_it_is(tiny_kwargs) -> None:
+    kwargs = {**tiny_kwargs, "distill": True, "actor_epochs": 2, "label_states_per_iter": 10, "relabel": "member"}
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, **kwargs)
+    model.learn(250)
+    ensemble = model.policy.ensemble
+    before = {key: value.clone() for key, value in ensemble.state_dict().items()}
+    assert not th.equal(before["target_std"], th.ones_like(before["target_std"]))
+    actor_only = {key: value for key, value in model.get_parameters()["policy"].items() if key.startswith("actor.")}
+    model.set_parameters({"policy": actor_only}, exact_match=False)
+    for key, value in ensemble.state_dict().items():
+        assert th.equal(value, before[key]), key  # target_std, target_mean, learns_variance were reset to 0 / 1 / True
+
+
 def test_the_fit_that_ends_learn_is_logged_with_its_timestep(tiny_kwargs) -> None:
     capture = CaptureLog()
     model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, **tiny_kwargs)
