@@ -577,10 +577,7 @@ class PSMPC(BaseAlgorithm):
         total_timesteps, callback = self._setup_learn(
             total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
         )
-        if self._last_obs is not obs_before:  # _setup_learn reset the env
-            # The episode stored last was cut by that reset: mark its end, or recent_episodes (the final
-            # relabelling) would join it to the next one.
-            self.replay_buffer.close_episodes()
+        env_was_reset = self._last_obs is not obs_before  # by _setup_learn
         callback.on_training_start(locals(), globals())
         assert self.env is not None
         if self._plan_state is None or len(self._plan_state[0]) != self.env.num_envs:
@@ -589,6 +586,14 @@ class PSMPC(BaseAlgorithm):
             self._actor_episodes_left = np.zeros(self.env.num_envs, dtype=np.int64)
         if len(self._planned_in_episode) != self.env.num_envs:
             self._planned_in_episode = np.zeros(self.env.num_envs, dtype=bool)
+        if env_was_reset:
+            # The episode stored last was cut by that reset: mark its end, or recent_episodes (the final
+            # relabelling) would join it to the next one. The new episodes get a member and a plan of their own
+            # (a random phase first would leave episode_start False at their first plan) and the next place in
+            # the MPC / actor alternation.
+            self.replay_buffer.close_episodes()
+            self._plan_state = self.policy.initial_state(self.env.num_envs)
+            self._end_episodes(np.ones(self.env.num_envs, dtype=bool))
         self._check_finite(self._current_obs(), "the env's reset")
         if self.policy.ensemble.fitted and self.replay_buffer.num_transitions() < MIN_FIT_TRANSITIONS:
             # A loaded model without its replay buffer: the next refits see only the transitions collected from now
@@ -730,7 +735,7 @@ class PSMPC(BaseAlgorithm):
             new_obs_raw, rewards_raw = cast(np.ndarray, new_obs), rewards
         next_obs = np.array(new_obs_raw, dtype=np.float32, copy=True)
         lost = np.zeros(self.env.num_envs, dtype=bool)  # transitions whose raw next state cannot be known
-        i: int | np.integer[Any]  # an int here, a numpy integer in the np.flatnonzero loop below
+        i: int
         for i, done in enumerate(dones):
             if done and infos[i].get("terminal_observation") is not None:
                 terminal = infos[i]["terminal_observation"]
@@ -757,16 +762,7 @@ class PSMPC(BaseAlgorithm):
         if self._vec_normalize_env is not None:
             self._last_original_obs = new_obs_raw
         self._last_episode_starts = dones
-        if self.distill:
-            # Alternate per env: one MPC episode, then actor_episodes_per_iter actor episodes (Algorithm 2). An
-            # episode of random actions only (before the first fit) is not the MPC one: the actor comes after MPC.
-            for i in np.flatnonzero(dones):
-                left = self._actor_episodes_left[i]
-                if left > 0:
-                    self._actor_episodes_left[i] = left - 1
-                elif self._planned_in_episode[i]:
-                    self._actor_episodes_left[i] = self.actor_episodes_per_iter
-        self._planned_in_episode[np.asarray(dones, dtype=bool)] = False
+        self._end_episodes(np.asarray(dones, dtype=bool))
         n_done = int(np.sum(dones))
         if n_done:
             self._episode_num += n_done
@@ -774,6 +770,19 @@ class PSMPC(BaseAlgorithm):
             if log_interval is not None and self._episode_num % log_interval < n_done:
                 self._dump_logs()
         return keep_going
+
+    def _end_episodes(self, ended: np.ndarray) -> None:
+        """Move the envs whose episode ended on in the schedule of Algorithm 2."""
+        if self.distill:
+            # Alternate per env: one MPC episode, then actor_episodes_per_iter actor episodes. An episode of random
+            # actions only (before the first fit) is not the MPC one: the actor comes after MPC.
+            for i in np.flatnonzero(ended):
+                left = self._actor_episodes_left[i]
+                if left > 0:
+                    self._actor_episodes_left[i] = left - 1
+                elif self._planned_in_episode[i]:
+                    self._actor_episodes_left[i] = self.actor_episodes_per_iter
+        self._planned_in_episode[ended] = False
 
     def train(self) -> None:
         """Refit the ensemble on every stored transition and log the fit."""

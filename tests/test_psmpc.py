@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -251,6 +252,31 @@ def test_an_episode_cut_by_a_new_learns_env_reset_ends_there_in_the_buffer(tiny_
     assert not data.terminated.any()  # cut, not terminated: the model still learns those transitions as non-terminal
     model.learn(5, reset_num_timesteps=False)  # no reset: the episode goes on
     assert [len(episode) for episode in model.replay_buffer.recent_episodes(100)] == [6, 9]
+
+
+def test_the_episode_a_new_learns_reset_starts_gets_its_own_member_and_plan(tiny_kwargs) -> None:
+    """After that reset a random phase (learning_starts) overwrote episode_start, so the first plan of the new
+    episode carried the cut episode's Thompson member and warm-start plan into it."""
+    model = PSMPC(
+        "MlpPolicy", "Pendulum-v1", seed=0, **{**tiny_kwargs, "ensemble_size": 5, "num_particles": 5, "learning_starts": 30}
+    )
+    model.learn(250)  # 50 steps into the second episode, planning with that episode's member
+    assert model._plan_state is not None and model._plan_state[1][0] >= 0
+    seen: list[tuple[np.ndarray, ...]] = []
+    plan = model.policy.plan
+
+    def recording_plan(obs: np.ndarray, state: Any, episode_start: Any, **kwargs: Any) -> Any:
+        action, new_state = plan(obs, state, episode_start, **kwargs)
+        seen.append(tuple(np.array(part, copy=True) for part in state) + (np.array(episode_start),))
+        return action, new_state
+
+    model.policy.plan = recording_plan  # type: ignore[method-assign]
+    model.learn(40)  # resets the env: 30 random steps, then plans inside the new episode
+    mean, members, _, episode_start = seen[0]
+    fresh_mean, fresh_members, _ = model.policy.initial_state(1)
+    assert members.tolist() == fresh_members.tolist() == [-1] and not episode_start.any()
+    np.testing.assert_array_equal(mean, fresh_mean)
+    assert all(state[1][0] == seen[1][1][0] >= 0 for state in seen[1:])  # then one member for the episode
 
 
 def test_the_reward_check_runs_again_on_an_env_given_by_load_or_set_env(tiny_kwargs, tmp_path) -> None:
