@@ -10,6 +10,7 @@ reset where ``episode_start`` is true, so ``evaluate_policy`` works unchanged.
 from __future__ import annotations
 
 import hashlib
+import io
 import os
 import pickle
 import time
@@ -17,6 +18,7 @@ import zipfile
 from collections.abc import Callable
 from typing import Any
 
+import cloudpickle
 import numpy as np
 import torch as th
 from gymnasium import spaces
@@ -90,6 +92,21 @@ def load_policy_file(cls: type[BasePolicy], path: Any, device: th.device | str =
                 "use model.policy or model.actor, or write the actor alone with model.export_actor"
             ) from error
         raise ValueError(f"Could not load an {name} from {str(path)!r}: the file is truncated or corrupt ({error})") from error
+
+
+def save_policy_file(policy: BasePolicy, path: Any) -> None:
+    """SB3's ``BasePolicy.save`` (read back by its ``load``), written in memory first: a payload that cannot be
+    pickled raises before the file at ``path`` is opened, so a good file there is never cut to a broken one.
+
+    cloudpickle stores a lambda or closure ``reward_fn`` / ``termination_fn`` by value, as ``PSMPC.save`` does; plain
+    ``pickle`` (``th.load``) reads it back.
+    """
+    payload = io.BytesIO()
+    th.save(
+        {"state_dict": policy.state_dict(), "data": policy._get_constructor_parameters()}, payload, pickle_module=cloudpickle
+    )
+    with open(path, "wb") as file:
+        file.write(payload.getbuffer())
 
 
 def _observation_seed(obs: np.ndarray) -> int:
@@ -263,6 +280,10 @@ class MPCPolicy(BasePolicy):
         self.actor: ActorPolicy | None = (
             ActorPolicy(observation_space, action_space, **self.actor_kwargs) if self.actor_kwargs is not None else None
         )
+
+    def save(self, path: str) -> None:
+        """SB3's ``save``, with a lambda ``reward_fn`` / ``termination_fn`` stored by value (``save_policy_file``)."""
+        save_policy_file(self, path)
 
     @classmethod
     def load(cls, path: str, device: th.device | str = "auto") -> MPCPolicy:  # type: ignore[override]
@@ -651,7 +672,7 @@ class ActorPolicy(BasePolicy):
                     f"obs_features={self.obs_features!r} cannot be saved with the actor ({error}): register it with "
                     "sb3_psmpc.rewards.register_actor_features and pass its name, or use a module-level function"
                 ) from error
-        super().save(path)
+        save_policy_file(self, path)
 
     @classmethod
     def load(cls, path: str, device: th.device | str = "auto") -> ActorPolicy:  # type: ignore[override]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import json
+import threading
 import zipfile
 from typing import Any
 
@@ -256,6 +257,35 @@ def test_a_policy_file_that_is_cut_flipped_or_another_policys_is_named(tiny_kwar
         ActorPolicy.load(str(tmp_path / "missing.pt"))
     assert isinstance(MPCPolicy.load(str(tmp_path / "mpc.pt")), MPCPolicy)  # the right files still load
     assert isinstance(ActorPolicy.load(str(tmp_path / "actor.pt")), ActorPolicy)
+
+
+def test_a_policy_that_cannot_be_saved_leaves_the_file_at_its_path_as_it_was(tiny_kwargs, tmp_path) -> None:
+    """policy.save opened (and so emptied) its file before pickling failed: a good file there was lost."""
+    from sb3_psmpc.policies import ActorPolicy, MPCPolicy
+    from sb3_psmpc.rewards import get_reward_spec
+
+    pendulum = get_reward_spec("Pendulum-v1").reward_fn
+    assert pendulum is not None
+    # A lambda reward_fn is valid (PSMPC.save stores it by value): its policy saves and loads too.
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, reward_fn=lambda obs, act, nxt: pendulum(obs, act, nxt), **tiny_kwargs)
+    model.learn(60)
+    model.policy.save(str(tmp_path / "mpc.pt"))
+    loaded = MPCPolicy.load(str(tmp_path / "mpc.pt"))
+    obs = np.array([[0.6, 0.8, -0.3]], dtype=np.float32)
+    np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], model.policy.predict(obs, deterministic=True)[0])
+    space = model.observation_space
+    good = ActorPolicy(space, model.action_space)
+    good.save(str(tmp_path / "actor.pt"))
+    before = (tmp_path / "actor.pt").read_bytes()
+    unsaveable = ActorPolicy(space, model.action_space, obs_features=lambda obs: obs[:, :1])
+    with pytest.raises(ValueError, match="cannot be saved with the actor"):
+        unsaveable.save(str(tmp_path / "actor.pt"))
+    assert (tmp_path / "actor.pt").read_bytes() == before
+    model.policy.reward_fn = lambda obs, act, nxt: pendulum(obs, act, nxt)
+    model.policy.termination_fn = threading.Lock()  # type: ignore[assignment]  # nothing can pickle it
+    with pytest.raises(TypeError):
+        model.policy.save(str(tmp_path / "mpc.pt"))
+    assert isinstance(MPCPolicy.load(str(tmp_path / "mpc.pt")), MPCPolicy)  # the earlier file is intact
 
 
 def test_unknown_hyperparameter_file_is_named() -> None:
