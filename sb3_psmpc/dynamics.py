@@ -81,6 +81,12 @@ class PlanningWeights:
     #: 0.03, three standard deviations of an input with std 0.01).
     input_mean: th.Tensor | None = None
     input_inv_std: th.Tensor | None = None
+    #: Set for weights in a low-precision dtype, where the head is not folded either: its standardised output is
+    #: turned into raw units in fp32, ``mean * target_std + target_mean`` and ``logvar + 2 log target_std``. Folded,
+    #: the head would output raw units in bf16: a delta of 5.0 +- 0.01 rounds to one value (spacing 0.03 there).
+    target_mean: th.Tensor | None = None
+    target_std: th.Tensor | None = None
+    logvar_shift: th.Tensor | None = None
     #: The model predicts no variance (fitted by MSE, Eq. 2): rollouts follow the mean, with no sampled noise.
     deterministic: bool = False
     #: ``exp`` of the two soft bounds, for :meth:`ProbabilisticEnsemble.rollout_mean_std`'s closed form.
@@ -250,9 +256,11 @@ class ProbabilisticEnsemble(nn.Module):
 
         In fp32 the input normaliser is folded into the first layer, which is exact:
         ``((x - m) / s) W + b = x (W / s^T) + (b - (m / s) W)``; in a lower precision it is applied in fp32 before
-        the cast (see :attr:`PlanningWeights.input_mean`). The target normaliser is folded into the head: the mean
-        columns are scaled by ``s_t`` and shifted by ``m_t``, and ``2 log s_t`` is added to the log-variance
-        columns' bias and to both soft bounds, which shifts the bounded log-variance by exactly ``2 log s_t``.
+        the cast (see :attr:`PlanningWeights.input_mean`). In fp32 the target normaliser is folded into the head:
+        the mean columns are scaled by ``s_t`` and shifted by ``m_t``, and ``2 log s_t`` is added to the
+        log-variance columns' bias; in a lower precision the head's output is de-standardised in fp32 after it
+        (see :attr:`PlanningWeights.target_mean`). Either way ``2 log s_t`` is added to both soft bounds, which
+        shifts the bounded log-variance by exactly ``2 log s_t``.
         """
         with th.no_grad():
             w0 = self.weights[0][member_index]
@@ -265,11 +273,12 @@ class ProbabilisticEnsemble(nn.Module):
             biases = [b0] + [b[member_index] for b in list(self.biases)[1:]]
             scale, shift = self.target_std, self.target_mean
             log_var_shift = 2.0 * th.log(scale)
-            head_w, head_b = weights[-1], biases[-1]
-            weights[-1] = th.cat([head_w[..., : self.out_dim] * scale, head_w[..., self.out_dim :]], dim=-1)
-            biases[-1] = th.cat(
-                [head_b[..., : self.out_dim] * scale + shift, head_b[..., self.out_dim :] + log_var_shift], dim=-1
-            )
+            if fold_inputs:
+                head_w, head_b = weights[-1], biases[-1]
+                weights[-1] = th.cat([head_w[..., : self.out_dim] * scale, head_w[..., self.out_dim :]], dim=-1)
+                biases[-1] = th.cat(
+                    [head_b[..., : self.out_dim] * scale + shift, head_b[..., self.out_dim :] + log_var_shift], dim=-1
+                )
             weights = [w.to(dtype).contiguous() for w in weights]
             biases = [b.to(dtype).contiguous() for b in biases]
             return PlanningWeights(
@@ -281,6 +290,9 @@ class ProbabilisticEnsemble(nn.Module):
                 dtype=dtype,
                 input_mean=None if fold_inputs else self.input_mean.detach().clone(),
                 input_inv_std=None if fold_inputs else (1.0 / self.input_std).detach(),
+                target_mean=None if fold_inputs else shift.detach().clone(),
+                target_std=None if fold_inputs else scale.detach().clone(),
+                logvar_shift=None if fold_inputs else log_var_shift.detach().clone(),
                 deterministic=not bool(self.learns_variance),
             )
 
@@ -335,6 +347,8 @@ class ProbabilisticEnsemble(nn.Module):
         :return: mean and bounded log-variance ``(G, R, out)``, fresh tensors that callers may keep
         """
         mean, raw_logvar = self._prepared_forward(pw, raw_inputs, None).float().split(self.out_dim, dim=-1)
+        if pw.target_mean is not None and pw.target_std is not None and pw.logvar_shift is not None:
+            mean, raw_logvar = mean * pw.target_std + pw.target_mean, raw_logvar + pw.logvar_shift
         return mean, self._bound_logvar(raw_logvar, pw.max_logvar, pw.min_logvar)
 
     def rollout_mean_std(self, pw: PlanningWeights, raw_inputs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
@@ -353,6 +367,9 @@ class ProbabilisticEnsemble(nn.Module):
             (head32,) = self._workspace(pw, "head32", groups, rows, [2 * self.out_dim], th.float32)
             head = head32.copy_(head)
         mean, raw_logvar = head.split(self.out_dim, dim=-1)
+        if pw.target_mean is not None and pw.target_std is not None and pw.logvar_shift is not None:
+            mean.mul_(pw.target_std).add_(pw.target_mean)  # in place on the fp32 copy
+            raw_logvar.add_(pw.logvar_shift)
         (std,) = self._workspace(pw, "std", groups, rows, [self.out_dim], th.float32)
         th.sub(raw_logvar, pw.max_logvar, out=std)
         std.sigmoid_().mul_(pw.max_var).add_(pw.min_var).sqrt_()

@@ -86,6 +86,28 @@ def test_bf16_planning_standardises_inputs_before_rounding_them() -> None:
     assert float((mean16 - mean32).pow(2).mean().sqrt()) < 0.05 * spread
 
 
+def test_bf16_planning_keeps_a_predicted_delta_far_from_0_with_a_small_spread() -> None:
+    """The output's analogue: a delta of 5 +- 0.01 that the model predicts well. With the target normaliser folded
+    into a bf16 head, the head output raw units in bf16 and every prediction rounded to one value."""
+    th.manual_seed(0)
+    ens = ProbabilisticEnsemble(1, 1, ensemble_size=2, hidden_sizes=(32, 32))
+    rng = np.random.default_rng(0)
+    obs, act = rng.normal(size=(1000, 1)), rng.uniform(-1, 1, size=(1000, 1))
+    deltas = 5.0 + 0.01 * act
+    ens.fit(obs, act, obs + deltas, np.zeros(1000), epochs=60, batch_size=100, holdout_ratio=0.0, learning_rate=3e-3)
+    inputs = th.as_tensor(np.concatenate([obs, act], axis=1), dtype=th.float32)[None].expand(2, -1, -1).contiguous()
+    truth = th.as_tensor(deltas, dtype=th.float32)
+    for call in ("rollout_step", "rollout_mean_std"):
+        mean32, _ = getattr(ens, call)(ens.planning_weights(th.arange(2), th.float32), inputs)
+        mean16, std16 = getattr(ens, call)(ens.planning_weights(th.arange(2), th.bfloat16), inputs)
+        error32 = float((mean32 - truth).abs().mean())
+        assert error32 < 0.2 * float(truth.std())  # the model itself has the spread
+        assert float((mean16 - truth).abs().mean()) < 2 * error32 + 0.05 * float(truth.std()), call
+    pw32 = ens.planning_weights(th.arange(2), th.float32)
+    std32 = ens.rollout_mean_std(pw32, inputs)[1]
+    th.testing.assert_close(std16, std32, rtol=3e-2, atol=0.0)
+
+
 def test_folded_target_normalizer_is_exact() -> None:
     th.manual_seed(0)
     ens = ProbabilisticEnsemble(3, 2, ensemble_size=3, hidden_sizes=(16,), learn_reward=True)
