@@ -414,6 +414,35 @@ class ProbabilisticEnsemble(nn.Module):
         bound_reg = 0.01 * (self.max_logvar.sum() - self.min_logvar.sum())
         return nll + bound_reg, mse_per_member
 
+    def _keep_mean_function(
+        self, input_mean: th.Tensor, input_std: th.Tensor, target_mean: th.Tensor, target_std: th.Tensor
+    ) -> None:
+        """Re-express the weights under the normalisers just fitted, so that the members predict the same raw mean
+        as under the previous ones (``input_*``, ``target_*``).
+
+        A refit fits the normalisers on its data first. Left as they were, the weights then computed another
+        function: on a refit whose data differ from the last fit's (a model resumed without its buffer, a ring
+        buffer that dropped its oldest rows) the "previous weights" that early stopping may keep (best epoch 0)
+        were up to 230x worse than the previous model before a step was taken. Both normalisers are affine, so
+        layer 0 and the head's mean columns are rewritten exactly: with ``z = (x - m) / s``,
+        ``z_old = z_new (s_new / s_old) + (m_new - m_old) / s_old``. A target dim that is constant in the new data is
+        predicted as that constant (zero weights), as a first fit predicts it. The log-variance columns and bounds
+        stay in standardised units: re-expressed, a dim constant until now (scale 1e-6) would get bounds near -27
+        that no fit could raise again.
+        """
+        with th.no_grad():
+            first_weights, first_biases = self.weights[0], self.biases[0]
+            first_biases.add_(th.matmul(((self.input_mean - input_mean) / input_std).unsqueeze(0), first_weights))
+            first_weights.mul_((self.input_std / input_std).reshape(1, -1, 1))
+            k = self.out_dim
+            head_weights, head_biases = self.weights[-1], self.biases[-1]
+            ratio = target_std / self.target_std
+            head_biases[..., :k] = head_biases[..., :k] * ratio + (target_mean - self.target_mean) / self.target_std
+            head_weights[..., :k] *= ratio
+            constant = (self.target_std <= CONSTANT_STD).reshape(-1)
+            head_biases[..., :k][..., constant] = 0.0
+            head_weights[..., :k][..., constant] = 0.0
+
     def fit(
         self,
         obs: np.ndarray,
@@ -477,12 +506,15 @@ class ProbabilisticEnsemble(nn.Module):
         if self.learn_reward:
             assert rewards is not None
             targets_np = np.concatenate([targets_np, rewards.reshape(-1, 1)], axis=-1)
+        previous = [self.input_mean.clone(), self.input_std.clone(), self.target_mean.clone(), self.target_std.clone()]
         self.fit_normalizer(obs, actions)
         if standardize_targets:
             self.fit_target_normalizer(targets_np)
         else:
             self.target_mean.zero_()
             self.target_std.fill_(1.0)
+        if self.fitted:
+            self._keep_mean_function(*previous)
 
         permutation = rng.permutation(n)
         n_holdout = min(int(n * holdout_ratio), max_holdout) if n >= 10 else 0

@@ -108,6 +108,28 @@ def test_bf16_planning_keeps_a_predicted_delta_far_from_0_with_a_small_spread() 
     th.testing.assert_close(std16, std32, rtol=3e-2, atol=0.0)
 
 
+def test_a_refit_on_other_data_starts_from_the_previous_models_predictions() -> None:
+    """A refit fits the normalisers on its own data first; the weights were left as they were, so before a single
+    step the model predicted something else (here 100x worse), and "kept its previous weights" did not mean it."""
+    th.manual_seed(0)
+    rng = np.random.default_rng(0)
+
+    def transitions(n: int, low: float, high: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        obs, act = rng.uniform(low, high, size=(n, 2)), rng.uniform(-1, 1, size=(n, 1))
+        return obs, act, obs + 0.1 * obs[:, ::-1] + 0.3 * act + 0.5
+
+    ens = ProbabilisticEnsemble(2, 1, ensemble_size=2, hidden_sizes=(32, 32))
+    wide = transitions(2000, -2.0, 2.0)
+    ens.fit(*wide, epochs=30, batch_size=128, holdout_ratio=0.0, rng=np.random.default_rng(0))
+    probe = [th.as_tensor(x[:200], dtype=th.float32) for x in transitions(200, -2.0, 2.0)[:2]]
+    before, _ = ens.predict(*probe)
+    narrow = transitions(60, 0.4, 0.6)
+    ens.fit(*narrow, epochs=1, learning_rate=0.0, holdout_ratio=0.0, bootstrap=False)  # no step: the normalisers only
+    assert not th.allclose(ens.input_std, th.ones_like(ens.input_std))
+    after, _ = ens.predict(*probe)
+    th.testing.assert_close(after, before, rtol=1e-4, atol=1e-4)
+
+
 def test_folded_target_normalizer_is_exact() -> None:
     th.manual_seed(0)
     ens = ProbabilisticEnsemble(3, 2, ensemble_size=3, hidden_sizes=(16,), learn_reward=True)
