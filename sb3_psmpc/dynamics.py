@@ -489,6 +489,8 @@ class ProbabilisticEnsemble(nn.Module):
         check_fit_options(loss_type, selection, holdout_ratio, patience)
         if self.learn_reward and rewards is None:
             raise ValueError("This ensemble learns the reward, so fit() needs rewards")
+        if len(obs) < MIN_FIT_TRANSITIONS:
+            raise ValueError(f"fit() needs at least {MIN_FIT_TRANSITIONS} transitions, got {len(obs)}")
         named = {"obs": obs, "actions": actions, "next_obs": next_obs, **({"rewards": rewards} if rewards is not None else {})}
         for name, array in named.items():
             finite = np.isfinite(np.asarray(array)).reshape(len(array), -1).all(axis=1)
@@ -500,8 +502,6 @@ class ProbabilisticEnsemble(nn.Module):
         rng = rng if rng is not None else np.random.default_rng()
         device = self.input_mean.device
         n = len(obs)
-        if n < MIN_FIT_TRANSITIONS:
-            raise ValueError(f"fit() needs at least {MIN_FIT_TRANSITIONS} transitions, got {n}")
         targets_np = next_obs - obs
         if self.learn_reward:
             assert rewards is not None

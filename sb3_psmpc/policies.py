@@ -384,6 +384,9 @@ class MPCPolicy(BasePolicy):
             state = self.initial_state(n_envs)
         if len(state[0]) != n_envs:
             raise ValueError(f"The plan state is for {len(state[0])} envs but {n_envs} observations were given")
+        if episode_start is not None and np.size(episode_start) != n_envs:
+            # Checked here, before the deterministic split into rows would slice it without a word.
+            raise ValueError(f"episode_start has {np.size(episode_start)} entries but {n_envs} observations were given")
         if deterministic and n_envs > 1:
             # One seeded generator draws the noise of a whole batch, so a row's plan would depend on its place
             # and on the other rows: plan each row as if alone, so its action is a function of its own

@@ -185,8 +185,22 @@ def test_episode_start_of_the_wrong_length_is_named(tiny_kwargs) -> None:
     model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, **tiny_kwargs)
     obs = np.zeros((1, 3), np.float32)
     _, state = model.predict(obs, deterministic=True)
-    with pytest.raises(ValueError, match="episode_start has 3 entries but the plan state is for 1 envs"):
+    with pytest.raises(ValueError, match="episode_start has 3 entries but 1 observations were given"):
         model.predict(obs, state=state, episode_start=np.zeros(3, dtype=bool), deterministic=True)
+    # With several envs a deterministic plan goes row by row: it sliced a wrong-length episode_start silently.
+    two = np.zeros((2, 3), np.float32)
+    for starts in (np.zeros(3, dtype=bool), np.zeros(1, dtype=bool)):
+        for deterministic in (True, False):
+            with pytest.raises(ValueError, match=f"episode_start has {len(starts)} entries but 2 observations"):
+                model.predict(two, episode_start=starts, deterministic=deterministic)
+
+
+def test_a_fit_on_no_transitions_says_how_many_it_needs() -> None:
+    from sb3_psmpc.dynamics import ProbabilisticEnsemble
+
+    empty = np.zeros((0, 2), np.float32)
+    with pytest.raises(ValueError, match="fit\\(\\) needs at least 2 transitions, got 0"):  # not a numpy reshape error
+        ProbabilisticEnsemble(2, 1, ensemble_size=2, hidden_sizes=(8,)).fit(empty, empty[:, :1], empty)
 
 
 @pytest.mark.parametrize(
