@@ -224,8 +224,8 @@ class TimedEvalCallback(BaseCallback):
         # The budget's own evaluation waits until learn() returns (run_one), after learn's last fit.
         if self.spec.eval_freq > 0 and self.n_calls % self.spec.eval_freq == 0 and self.num_timesteps < self.spec.budget:
             if hasattr(self.model, "_refit_due"):
-                # PSMPC/MPC: the callback runs before the step's transition is stored, so an episode that ends here
-                # has not been fitted on yet; its refit comes before the next action, and the evaluation after it.
+                # PSMPC/MPC: an episode that ends here has not been fitted on yet; its refit comes before the next
+                # action, and the evaluation after it.
                 self._deferred = self.num_timesteps
             else:
                 self.evaluate()

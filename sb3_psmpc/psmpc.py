@@ -573,7 +573,7 @@ class PSMPC(BaseAlgorithm):
         """
         if self.env is None:  # SB3's _setup_learn would only assert
             raise ValueError("You must set the environment before calling learn(): PSMPC.load(path, env=...) or set_env(env)")
-        obs_before = self._last_obs
+        obs_before, starts_before = self._last_obs, self._last_episode_starts
         total_timesteps, callback = self._setup_learn(
             total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
         )
@@ -589,11 +589,12 @@ class PSMPC(BaseAlgorithm):
         if env_was_reset:
             # The episode stored last was cut by that reset: mark its end, or recent_episodes (the final
             # relabelling) would join it to the next one. The new episodes get a member and a plan of their own
-            # (a random phase first would leave episode_start False at their first plan) and the next place in
-            # the MPC / actor alternation.
+            # (a random phase first would leave episode_start False at their first plan), and an env whose episode
+            # was cut (not one saved as it ended) the next place in the MPC / actor alternation.
             self.replay_buffer.close_episodes()
             self._plan_state = self.policy.initial_state(self.env.num_envs)
-            self._end_episodes(np.ones(self.env.num_envs, dtype=bool))
+            if starts_before is not None and len(starts_before) == self.env.num_envs:
+                self._end_episodes(~np.asarray(starts_before, dtype=bool))
         self._check_finite(self._current_obs(), "the env's reset")
         if self.policy.ensemble.fitted and self.replay_buffer.num_transitions() < MIN_FIT_TRANSITIONS:
             # A loaded model without its replay buffer: the next refits see only the transitions collected from now
@@ -721,10 +722,6 @@ class PSMPC(BaseAlgorithm):
         # As SAC does every step: a learning-rate schedule is read at the progress of the refit that uses it.
         self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
         callback.update_locals(locals())
-        # Called before the transition is stored (as SAC does); when it stops learn the transition is still stored
-        # and the last observation moved on, so that a resumed learn neither loses it nor stores a transition from
-        # a stale observation to the env's next state.
-        keep_going = callback.on_step()
         self._update_info_buffer(infos, dones)
 
         if self._vec_normalize_env is not None:
@@ -769,7 +766,10 @@ class PSMPC(BaseAlgorithm):
             self._episodes_since_fit += n_done
             if log_interval is not None and self._episode_num % log_interval < n_done:
                 self._dump_logs()
-        return keep_going
+        # Called once the step is stored and counted (SAC calls it before): a CheckpointCallback's file then holds
+        # the step's transition and the episode it may end, so the resumed run refits (or switches to the actor)
+        # where the live one does. When it stops learn, nothing of the step is lost either.
+        return callback.on_step()
 
     def _end_episodes(self, ended: np.ndarray) -> None:
         """Move the envs whose episode ended on in the schedule of Algorithm 2."""

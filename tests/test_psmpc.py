@@ -341,8 +341,35 @@ def test_learn_mujoco_env_and_sb3_tools(tiny_kwargs, tmp_path) -> None:
     buffer_file = next(f for f in saved if "replay_buffer" in f)
     fresh = MPC("MlpPolicy", env, seed=0, **tiny_kwargs)
     fresh.load_replay_buffer(str(tmp_path / "ckpt" / buffer_file), truncate_last_traj=True)  # SB3's signature
-    # SB3's order (as SAC): callbacks run before the step's transition is stored.
-    assert fresh.replay_buffer.num_transitions() in (149, 299)
+    # Callbacks run once the step is stored: the buffer holds every step of the checkpoint's count.
+    assert fresh.replay_buffer.num_transitions() in (150, 300)
+
+
+def test_a_checkpoint_on_an_episodes_last_step_resumes_where_the_live_run_went_on(tiny_kwargs, tmp_path) -> None:
+    """SAC's order (callbacks before the step is stored) saved Pendulum's 200th step without its transition and
+    without the episode it ended, so a resumed run planned where the live one played the actor, and planned on the
+    old model where the live one refitted."""
+    kwargs = {**tiny_kwargs, "distill": True, "actor_epochs": 2, "label_states_per_iter": 10, "relabel": "member"}
+    ckpt = CheckpointCallback(save_freq=200, save_path=str(tmp_path), save_replay_buffer=True)
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, **kwargs)
+    model.learn(410, callback=ckpt)  # an MPC episode, the actor's from step 200, a refit at 400
+
+    def resume(steps: int) -> PSMPC:
+        resumed = PSMPC.load(tmp_path / f"rl_model_{steps}_steps.zip", env="Pendulum-v1")
+        resumed.load_replay_buffer(tmp_path / f"rl_model_replay_buffer_{steps}_steps.pkl")
+        assert resumed.num_timesteps == resumed.replay_buffer.num_transitions() == steps
+        assert resumed._episode_num == steps // 200
+        return resumed
+
+    after_mpc = resume(200)
+    assert after_mpc._actor_episodes_left.tolist() == [1] and not after_mpc._refit_due()
+    after_mpc.learn(10, reset_num_timesteps=False)
+    assert not after_mpc._planned_in_episode.any()  # the actor acted, as in the live run
+    after_actor = resume(400)
+    assert after_actor._refit_due()
+    updates = after_actor._n_updates
+    after_actor.learn(10, reset_num_timesteps=False)
+    assert after_actor._n_updates == updates + 1 == model._n_updates
 
 
 def test_psmpc_learns_the_point_task(tiny_kwargs) -> None:
