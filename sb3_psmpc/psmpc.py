@@ -358,6 +358,7 @@ class PSMPC(BaseAlgorithm):
         # given (constructor, load(env=...), set_env): a wrapper may change what the planner must optimise.
         self._check_reward_at_fit = True
         self._episodes_since_fit = 0
+        self._dump_due = False  # an episode's log row waits for the refit it may make due (learn)
         self._plan_state: PlanState | None = None
         self._note_obs_normalization()
         if getattr(self, "observation_space", None) is not None:
@@ -616,7 +617,15 @@ class PSMPC(BaseAlgorithm):
                 if self._refit_due():
                     callback.on_rollout_end()
                     self._fit_iteration()
+                    if log_interval is not None:
+                        # Its own row at its own step: dumped with the next episode's, a refit's losses were
+                        # written an episode late, and a learn that ended mid-episode never wrote its last ones.
+                        self._dump_logs()
+                        self._dump_due = False
                     callback.on_rollout_start()
+            if self._dump_due:  # the episode that ended last step, with no refit after it
+                self._dump_logs()
+                self._dump_due = False
                 actions = self._collect_actions()  # lines 4-6 (planner, member j) and 9-10 (actor samples)
             if not self._step_env(actions, callback, log_interval):  # lines 7 and 11: act, augment D'
                 break
@@ -625,7 +634,10 @@ class PSMPC(BaseAlgorithm):
             # The budget ended with an iteration: fit on its data now, not at the next learn(), so the model
             # returned (and saved, and evaluated) has learned from every episode it collected.
             self._fit_iteration()
-            self._dump_logs()  # this fit's losses in a full row (timesteps, episodes), as the episodes' dumps carry the others
+            self._dump_due = log_interval is not None
+        if self._dump_due:
+            self._dump_logs()
+            self._dump_due = False
         final_fit = self.final_relabel_states > 0 or self.final_fresh_actor
         if final_fit and self.num_timesteps >= total_timesteps and self._actor_fits > 0:  # the budget reached, an actor fitted
             if self.final_relabel_states > 0:
@@ -765,7 +777,7 @@ class PSMPC(BaseAlgorithm):
             self._episode_num += n_done
             self._episodes_since_fit += n_done
             if log_interval is not None and self._episode_num % log_interval < n_done:
-                self._dump_logs()
+                self._dump_due = True  # at the next loop step: after the refit this episode may make due
         # Called once the step is stored and counted (SAC calls it before): a CheckpointCallback's file then holds
         # the step's transition and the episode it may end, so the resumed run refits (or switches to the actor)
         # where the live one does. When it stops learn, nothing of the step is lost either.

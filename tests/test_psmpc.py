@@ -198,8 +198,22 @@ def test_the_fit_that_ends_learn_is_logged_with_its_timestep(tiny_kwargs) -> Non
     model.learn(400)  # the budget ends with an episode: learn fits on it before returning
     fits = [values for values in capture.dumps if "train/holdout_mse" in values]
     assert model._n_updates == 3 and len(fits) == 3
-    # A CSV or JSON reader places each row by its time/total_timesteps (TensorBoard has the step either way).
-    assert [values.get("time/total_timesteps") for values in fits] == [200, 400, 400]
+    # Each fit in its own row at its own step: the first at learning_starts, then after each episode (with that
+    # episode's row). A CSV or JSON reader places each row by its time/total_timesteps.
+    assert [values.get("time/total_timesteps") for values in fits] == [50, 200, 400]
+    assert [values["train/n_transitions"] for values in fits] == [50, 200, 400]
+    assert "rollout/ep_rew_mean" in fits[1] and "rollout/ep_rew_mean" in fits[2]
+    assert len([values for values in capture.dumps if values.get("time/total_timesteps") == 200]) == 1
+
+
+def test_the_last_refit_of_a_learn_that_ends_mid_episode_is_logged(tiny_kwargs) -> None:
+    capture = CaptureLog()
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, **tiny_kwargs)
+    model.set_logger(Logger(folder=None, output_formats=[capture]))
+    model.learn(250)  # fits at 50 and 200; it ends 50 steps into the second episode
+    assert model._n_updates == 2
+    fits = [values for values in capture.dumps if "train/n_transitions" in values]
+    assert [values["train/n_transitions"] for values in fits] == [50, 200]  # the old code wrote only the first
 
 
 def test_on_step_false_stops_training(tiny_kwargs) -> None:
