@@ -123,11 +123,19 @@ def test_a_refit_on_other_data_starts_from_the_previous_models_predictions() -> 
     ens.fit(*wide, epochs=30, batch_size=128, holdout_ratio=0.0, rng=np.random.default_rng(0))
     probe = [th.as_tensor(x[:200], dtype=th.float32) for x in transitions(200, -2.0, 2.0)[:2]]
     before, _ = ens.predict(*probe)
-    narrow = transitions(60, 0.4, 0.6)
+    narrow = transitions(60, 0.0, 1.0)  # scales 3.3-4x smaller: re-expressed
     ens.fit(*narrow, epochs=1, learning_rate=0.0, holdout_ratio=0.0, bootstrap=False)  # no step: the normalisers only
     assert not th.allclose(ens.input_std, th.ones_like(ens.input_std))
     after, _ = ens.predict(*probe)
     th.testing.assert_close(after, before, rtol=1e-4, atol=1e-4)
+    # A scale that changed 10^4-fold is left in standardised units: re-expressed, its layer-0 weights would grow
+    # 10^4-fold and saturate the hidden units.
+    resting = transitions(200, 0.0, 1.0)
+    resting[0][:, 1] = 0.3 + 1e-4 * rng.normal(size=200)
+    ens.fit(*resting, epochs=1, learning_rate=0.0, holdout_ratio=0.0, bootstrap=False)
+    largest = float(ens.weights[0].detach().abs().max())
+    ens.fit(*transitions(200, -1.0, 1.0), epochs=1, learning_rate=0.0, holdout_ratio=0.0, bootstrap=False)
+    assert float(ens.weights[0].detach().abs().max()) < 2 * largest
 
 
 def test_folded_target_normalizer_is_exact() -> None:
