@@ -543,7 +543,10 @@ class PSMPC(BaseAlgorithm):
         if saved_alternation is None or len(saved_alternation) != n_envs:
             self._actor_episodes_left = np.zeros(n_envs, dtype=np.int64)
         # Whether the planner acted in each env's current episode: one of random actions only is no MPC episode.
-        self._planned_in_episode = np.zeros(n_envs, dtype=bool)
+        # Saved, so that an MPC episode cut by the reset after load moves the env on to its actor episode.
+        saved_planned = getattr(self, "_planned_in_episode", None)
+        if saved_planned is None or len(saved_planned) != n_envs:
+            self._planned_in_episode = np.zeros(n_envs, dtype=bool)
         self.policy = self.policy_class(self.observation_space, self.action_space, self.lr_schedule, **policy_kwargs)
         self.policy = self.policy.to(self.device)
         if self.policy.planning_dtype == "bfloat16" and self.device.type == "cpu" and not cpu_has_native_bf16():
@@ -569,8 +572,8 @@ class PSMPC(BaseAlgorithm):
         """Algorithm 2: random exploration, fit the ensemble, then episodes of MPC with a sampled member.
 
         With ``distill=True`` each MPC episode is followed by ``actor_episodes_per_iter`` episodes of the actor,
-        and every refit of the model is followed by one of the actor. ``log_interval`` counts episodes; a
-        callback whose ``on_step`` returns False stops training.
+        and every refit of the model is followed by one of the actor. A log row is written every ``log_interval``
+        episodes and after each refit (``None``: none); a callback whose ``on_step`` returns False stops training.
         """
         if self.env is None:  # SB3's _setup_learn would only assert
             raise ValueError("You must set the environment before calling learn(): PSMPC.load(path, env=...) or set_env(env)")
@@ -611,21 +614,20 @@ class PSMPC(BaseAlgorithm):
             self._episodes_since_fit = 0
         callback.on_rollout_start()
         while self.num_timesteps < total_timesteps:
-            if self.num_timesteps < self.learning_starts or not self._can_fit():
-                actions = np.stack([self.action_space.sample() for _ in range(self.env.num_envs)])  # line 1: random
-            else:
-                if self._refit_due():
-                    callback.on_rollout_end()
-                    self._fit_iteration()
-                    if log_interval is not None:
-                        # Its own row at its own step: dumped with the next episode's, a refit's losses were
-                        # written an episode late, and a learn that ended mid-episode never wrote its last ones.
-                        self._dump_logs()
-                        self._dump_due = False
-                    callback.on_rollout_start()
-            if self._dump_due:  # the episode that ended last step, with no refit after it
+            random_phase = self.num_timesteps < self.learning_starts or not self._can_fit()
+            if not random_phase and self._refit_due():
+                callback.on_rollout_end()
+                self._fit_iteration()
+                # Its own row at its own step: dumped with the next episode's, a refit's losses were written an
+                # episode late, and a learn that ended mid-episode never wrote its last ones.
+                self._dump_due = self._dump_due or log_interval is not None
+                callback.on_rollout_start()
+            if self._dump_due:  # the episode that ended on the last step, and the refit it made due
                 self._dump_logs()
                 self._dump_due = False
+            if random_phase:
+                actions = np.stack([self.action_space.sample() for _ in range(self.env.num_envs)])  # line 1: random
+            else:
                 actions = self._collect_actions()  # lines 4-6 (planner, member j) and 9-10 (actor samples)
             if not self._step_env(actions, callback, log_interval):  # lines 7 and 11: act, augment D'
                 break
@@ -1108,7 +1110,6 @@ class PSMPC(BaseAlgorithm):
             *super()._excluded_save_params(),
             "replay_buffer",
             "_plan_state",
-            "_planned_in_episode",
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:

@@ -84,9 +84,9 @@ def test_each_refit_logs_the_model_fit(tiny_kwargs) -> None:
     model.set_logger(Logger(folder=None, output_formats=[capture]))
     model.learn(450)
     fits = [values for values in capture.dumps if "train/holdout_mse" in values]
-    # Fits at steps 50, 201 and 401; the logger dumps at episode ends (200, 400), as SB3's off-policy algorithms
-    # do, so the third is written at the next one, after this budget.
-    assert model._n_updates == 3 and len(fits) == 2
+    # Fits at steps 50, 200 and 400, each written in its own row (the third was lost when dumps came only at
+    # episode ends, as in SB3's off-policy algorithms: the next one came after this budget).
+    assert model._n_updates == 3 and len(fits) == 3
     for values in fits:
         assert 0 <= values["train/members_kept_previous"] <= model.ensemble_size
         assert values["train/model_epochs"] <= model.model_epochs and np.isfinite(values["train/holdout_nll"])
@@ -291,6 +291,18 @@ def test_the_episode_a_new_learns_reset_starts_gets_its_own_member_and_plan(tiny
     assert members.tolist() == fresh_members.tolist() == [-1] and not episode_start.any()
     np.testing.assert_array_equal(mean, fresh_mean)
     assert all(state[1][0] == seen[1][1][0] >= 0 for state in seen[1:])  # then one member for the episode
+
+
+def test_an_mpc_episode_cut_by_the_reset_after_load_is_followed_by_the_actors(tiny_kwargs, tmp_path) -> None:
+    kwargs = {**tiny_kwargs, "distill": True, "actor_epochs": 2, "label_states_per_iter": 10, "relabel": "member"}
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, **kwargs)
+    model.learn(450)  # MPC from 400: cut there
+    assert model._actor_episodes_left.tolist() == [0] and model._planned_in_episode.all()
+    model.save(tmp_path / "cut")
+    model.learn(1)  # the same process: the reset ends the MPC episode, the actor's comes next
+    loaded = PSMPC.load(tmp_path / "cut", env="Pendulum-v1")
+    loaded.learn(1)  # whether the planner acted in the episode was not saved: the loaded model planned again
+    assert loaded._actor_episodes_left.tolist() == model._actor_episodes_left.tolist() == [1]
 
 
 def test_the_reward_check_runs_again_on_an_env_given_by_load_or_set_env(tiny_kwargs, tmp_path) -> None:
