@@ -59,7 +59,8 @@ class RunSpec:
     :param eval_freq: env steps between evaluations (the budget itself is always evaluated)
     :param n_eval_episodes: deterministic episodes per evaluation
     :param overrides: constructor kwargs replacing the YAML's (PSMPC/MPC) or SB3's defaults (SAC)
-    :param log_dir: TensorBoard logs and the final saved model go here
+    :param log_dir: TensorBoard logs (in ``<algo>_<env>_<seed>_1``) and the final saved model
+        (``<algo>_<env>_<seed>.zip``) go here
     :param progress_csv: each evaluation is appended to this CSV as soon as it is made, so a run that is cut
         short (hours-long HalfCheetah runs) keeps what it measured
     """
@@ -251,11 +252,14 @@ def run_one(spec: RunSpec) -> list[EvalRow]:
     rows: list[EvalRow] = []
     callback = TimedEvalCallback(spec, eval_env, rows)
     model = _make_model(spec, env)
-    model.learn(spec.budget, callback=callback)
+    run_name = f"{spec.algo}_{spec.env_id.replace('/', '_')}_{spec.seed}"
+    # Named after the run: with SB3's default (the class name) a sweep's folders were PSMPC_1, PSMPC_2, ... in the
+    # order the runs happened to start, so which was which could not be told.
+    model.learn(spec.budget, callback=callback, tb_log_name=run_name)
     if not rows or rows[-1].timesteps != model.num_timesteps:
         callback.evaluate()  # the model learn() returned, after its last update
     if spec.log_dir:
-        model.save(os.path.join(spec.log_dir, f"{spec.algo}_{spec.env_id.replace('/', '_')}_{spec.seed}"))
+        model.save(os.path.join(spec.log_dir, run_name))
     return rows
 
 

@@ -107,6 +107,15 @@ def test_ray_path_with_a_local_cluster(tmp_path) -> None:
     assert "| Pendulum-v1 | psmpc | 40 |" in summarize(rows)
 
 
+def test_each_runs_tensorboard_folder_is_named_after_the_run(tmp_path) -> None:
+    pytest.importorskip("tensorboard")
+    run_one(RunSpec("psmpc", "Pendulum-v1", 0, 60, 60, 1, TINY, log_dir=str(tmp_path)))
+    run_one(RunSpec("sac", "Pendulum-v1", 3, 60, 60, 1, {"learning_starts": 10}, log_dir=str(tmp_path)))
+    folders = sorted(path.name for path in tmp_path.iterdir() if path.is_dir())
+    assert folders == ["psmpc_Pendulum-v1_0_1", "sac_Pendulum-v1_3_1"]  # PSMPC_1 and SAC_1 before
+    assert (tmp_path / "psmpc_Pendulum-v1_0.zip").is_file()
+
+
 def test_deterministic_episode_resets_the_plan_and_sums_reward_parts() -> None:
     import gymnasium as gym
 
