@@ -29,7 +29,10 @@ __all__ = ["ProbabilisticEnsemble", "FitReport", "PlanningWeights"]
 LOSS_TYPES = ("nll", "mse")
 HOLDOUT_SELECTIONS = ("mse", "nll")
 MIN_FIT_TRANSITIONS = 2  # a fit needs a spread to normalise by
-MAX_REEXPRESSED_RATIO = 10.0  # a refit keeps the mean function of the dims whose scale changed by less than this
+# A refit keeps the mean function of the dims whose scale changed by less than this factor and whose mean moved by
+# less than this many scales; beyond, the re-expressed weights or biases grow large enough to saturate the hidden units.
+MAX_REEXPRESSED_RATIO = 10.0
+MAX_REEXPRESSED_SHIFT = 3.0
 # A normaliser dim whose std is below this counts as constant: inputs keep scale 1, targets take it as their scale.
 CONSTANT_STD = 1e-6
 
@@ -59,9 +62,11 @@ class FitReport:
     best_epoch_per_member: list[int] = field(default_factory=list)
 
 
-def _moderate(ratio: th.Tensor) -> th.Tensor:
-    """Where a normaliser's scale changed by less than :data:`MAX_REEXPRESSED_RATIO` either way."""
-    return (ratio < MAX_REEXPRESSED_RATIO) & (ratio > 1.0 / MAX_REEXPRESSED_RATIO)
+def _moderate(ratio: th.Tensor, shift: th.Tensor) -> th.Tensor:
+    """Where a normaliser's scale changed by less than :data:`MAX_REEXPRESSED_RATIO` either way and its mean by
+    less than :data:`MAX_REEXPRESSED_SHIFT` of its old (input) or new (target) scale."""
+    scale_kept = (ratio < MAX_REEXPRESSED_RATIO) & (ratio > 1.0 / MAX_REEXPRESSED_RATIO)
+    return scale_kept & (shift.abs() < MAX_REEXPRESSED_SHIFT)
 
 
 @dataclass
@@ -432,24 +437,25 @@ class ProbabilisticEnsemble(nn.Module):
         were up to 230x worse than the previous model before a step was taken. Both normalisers are affine, so
         layer 0 and the head's mean columns are rewritten exactly: with ``z = (x - m) / s``,
         ``z_old = z_new (s_new / s_old) + (m_new - m_old) / s_old``. Only dims whose scale changed by less than 10x
-        are: an input whose old spread was tiny (a resting velocity in the random phase) would get layer-0 weights
-        in the thousands, which saturate the hidden units past what a refit's epochs undo (test MSE 80 against
-        0.002 at a 1e5 change); those dims stay in standardised units, as they did. A target dim that is constant
-        in the new data is predicted as that constant (zero weights), as a first fit predicts it. The log-variance
-        columns and bounds stay in standardised units: re-expressed, a dim constant until now (scale 1e-6) would
-        get bounds near -27 that no fit could raise again.
+        and whose mean moved by less than 3 scales are: an input whose old spread was tiny (a resting velocity in
+        the random phase) would get layer-0 weights in the thousands, which saturate the hidden units past what a
+        refit's epochs undo (test MSE 80 against 0.002 at a 1e5 change), and a mean moved by 200 of its old scales
+        biases of ~250 (MSE 3.2 against 0.0008); those dims stay in standardised units, as they did. A target dim
+        that is constant in the new data is predicted as that constant (zero weights), as a first fit predicts it.
+        The log-variance columns and bounds stay in standardised units: re-expressed, a dim constant until now
+        (scale 1e-6) would get bounds near -27 that no fit could raise again.
         """
         with th.no_grad():
             first_weights, first_biases = self.weights[0], self.biases[0]
             input_ratio = self.input_std / input_std
-            kept = _moderate(input_ratio)
+            kept = _moderate(input_ratio, (self.input_mean - input_mean) / input_std)
             shift = th.where(kept, (self.input_mean - input_mean) / input_std, th.zeros_like(input_ratio))
             first_biases.add_(th.matmul(shift.unsqueeze(0), first_weights))
             first_weights.mul_(th.where(kept, input_ratio, th.ones_like(input_ratio)).reshape(1, -1, 1))
             k = self.out_dim
             head_weights, head_biases = self.weights[-1], self.biases[-1]
             ratio = target_std / self.target_std
-            kept = _moderate(ratio)
+            kept = _moderate(ratio, (target_mean - self.target_mean) / self.target_std)
             ratio = th.where(kept, ratio, th.ones_like(ratio))
             head_shift = th.where(kept, (target_mean - self.target_mean) / self.target_std, th.zeros_like(ratio))
             head_biases[..., :k] = head_biases[..., :k] * ratio + head_shift

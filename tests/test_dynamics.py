@@ -136,6 +136,12 @@ def test_a_refit_on_other_data_starts_from_the_previous_models_predictions() -> 
     largest = float(ens.weights[0].detach().abs().max())
     ens.fit(*transitions(200, -1.0, 1.0), epochs=1, learning_rate=0.0, holdout_ratio=0.0, bootstrap=False)
     assert float(ens.weights[0].detach().abs().max()) < 2 * largest
+    # So is a mean that moved by 200 of its old scales: re-expressed, layer 0's biases would grow ~200-fold.
+    largest_bias = float(ens.biases[0].detach().abs().max())
+    moved = transitions(200, -1.0, 1.0)
+    moved[0][:, 0] += 200 * float(ens.input_std[0, 0])
+    ens.fit(*moved, epochs=1, learning_rate=0.0, holdout_ratio=0.0, bootstrap=False)
+    assert float(ens.biases[0].detach().abs().max()) < 2 * largest_bias + 1.0
 
 
 def test_folded_target_normalizer_is_exact() -> None:
