@@ -118,9 +118,9 @@ class PSMPC(BaseAlgorithm):
     :param optimizer: ``"cem"``, ``"icem"`` or ``"random"``
     :param exploration: ``"thompson"`` (PSMPC: one member per episode, Sec. IV-B) or ``"none"`` (plain MPC)
     :param learning_starts: random-action steps before the first model fit (Algorithm 2, line 1)
-    :param train_freq: refit the model after this many iterations of Algorithm 2 (line 13), counted in finished
-        episodes summed over all envs: one MPC episode per iteration, plus ``actor_episodes_per_iter`` actor
-        episodes when ``distill=True``
+    :param train_freq: refit the model after this many iterations of Algorithm 2 (line 13) of each env, counted
+        in finished episodes summed over all envs: an iteration is one MPC episode, plus ``actor_episodes_per_iter``
+        actor episodes when ``distill=True``, so a refit comes every ``train_freq * n_envs * (1 + ...)`` episodes
     :param model_epochs: maximum epochs of one refit (early stopping on the holdout set may stop sooner)
     :param batch_size: minibatch size of model training
     :param learning_rate: Adam learning rate of the model, or a schedule of the remaining progress (read at each refit)
@@ -598,7 +598,9 @@ class PSMPC(BaseAlgorithm):
             self.replay_buffer.close_episodes()
             self._plan_state = self.policy.initial_state(self.env.num_envs)
             if starts_before is not None and len(starts_before) == self.env.num_envs:
-                self._end_episodes(~np.asarray(starts_before, dtype=bool))
+                cut = ~np.asarray(starts_before, dtype=bool)
+                self._episodes_since_fit += int(cut.sum())  # it ended, so the refit comes where it would have
+                self._end_episodes(cut)
         self._check_finite(self._current_obs(), "the env's reset")
         if self.policy.ensemble.fitted and self.replay_buffer.num_transitions() < MIN_FIT_TRANSITIONS:
             # A loaded model without its replay buffer: the next refits see only the transitions collected from now
@@ -664,7 +666,9 @@ class PSMPC(BaseAlgorithm):
 
     @property
     def _episodes_per_iteration(self) -> int:
-        return self.train_freq * (1 + (self.actor_episodes_per_iter if self.distill else 0))
+        # Each env plays its own iterations: with 2 envs, 2 MPC episodes and then 2 actor episodes make one
+        # iteration of each, not two (which put a refit between each env's MPC episode and its actor's).
+        return self.train_freq * self.n_envs * (1 + (self.actor_episodes_per_iter if self.distill else 0))
 
     def _collect_actions(self) -> np.ndarray:
         """Planner actions for envs in an MPC episode, actor samples for envs in an actor episode.

@@ -305,6 +305,32 @@ def test_an_mpc_episode_cut_by_the_reset_after_load_is_followed_by_the_actors(ti
     assert loaded._actor_episodes_left.tolist() == model._actor_episodes_left.tolist() == [1]
 
 
+def test_an_episode_cut_by_a_new_learns_reset_counts_towards_the_next_refit(tiny_kwargs) -> None:
+    """Not counted, the cut episode moved every later refit from after an actor episode to after an MPC one."""
+    kwargs = {**tiny_kwargs, "distill": True, "actor_epochs": 2, "label_states_per_iter": 10, "relabel": "member"}
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, **kwargs)
+    model.learn(450)  # refit at 400 after the actor's episode; MPC from 400, cut at 450 by the next learn's reset
+    updates = model._n_updates
+    model.learn(210)  # the actor's episode (0-200), then the refit
+    assert model._n_updates == updates + 1
+
+
+def test_with_two_envs_a_refit_comes_after_each_envs_mpc_and_actor_episodes(tiny_kwargs) -> None:
+    kwargs = {**tiny_kwargs, "distill": True, "actor_epochs": 2, "label_states_per_iter": 10, "relabel": "member"}
+    env = make_vec_env(lambda: gym.make("Pendulum-v1", max_episode_steps=50), n_envs=2, seed=0)
+    model = PSMPC("MlpPolicy", env, seed=0, **kwargs)
+    fits: list[int] = []
+    train = model.train
+
+    def recording_train() -> None:
+        fits.append(model.num_timesteps)
+        train()
+
+    model.train = recording_train  # type: ignore[method-assign]
+    model.learn(420)  # 2 envs of 50-step episodes: MPC from step 25 of each, the actor's from 50, MPC from 100, ...
+    assert fits == [50, 200, 400]  # [50, 100, 200, 300, 400]: a refit between each env's MPC and actor episodes
+
+
 def test_the_reward_check_runs_again_on_an_env_given_by_load_or_set_env(tiny_kwargs, tmp_path) -> None:
     import warnings
 
