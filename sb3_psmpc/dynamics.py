@@ -108,6 +108,12 @@ class PlanningWeights:
         self.min_var = self.min_logvar.exp()
         self.max_var = self.max_logvar.exp()
 
+    def to_raw_units_(self, mean: th.Tensor, raw_logvar: th.Tensor) -> None:
+        """De-standardise the head's fp32 output in place where the head was not folded (see :attr:`target_mean`)."""
+        if self.target_mean is not None and self.target_std is not None and self.logvar_shift is not None:
+            mean.mul_(self.target_std).add_(self.target_mean)
+            raw_logvar.add_(self.logvar_shift)
+
 
 def check_fit_options(
     loss_type: str,
@@ -358,8 +364,7 @@ class ProbabilisticEnsemble(nn.Module):
         :return: mean and bounded log-variance ``(G, R, out)``, fresh tensors that callers may keep
         """
         mean, raw_logvar = self._prepared_forward(pw, raw_inputs, None).float().split(self.out_dim, dim=-1)
-        if pw.target_mean is not None and pw.target_std is not None and pw.logvar_shift is not None:
-            mean, raw_logvar = mean * pw.target_std + pw.target_mean, raw_logvar + pw.logvar_shift
+        pw.to_raw_units_(mean, raw_logvar)  # only in a low precision, where .float() made a fresh copy
         return mean, self._bound_logvar(raw_logvar, pw.max_logvar, pw.min_logvar)
 
     def rollout_mean_std(self, pw: PlanningWeights, raw_inputs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
@@ -378,9 +383,7 @@ class ProbabilisticEnsemble(nn.Module):
             (head32,) = self._workspace(pw, "head32", groups, rows, [2 * self.out_dim], th.float32)
             head = head32.copy_(head)
         mean, raw_logvar = head.split(self.out_dim, dim=-1)
-        if pw.target_mean is not None and pw.target_std is not None and pw.logvar_shift is not None:
-            mean.mul_(pw.target_std).add_(pw.target_mean)  # in place on the fp32 copy
-            raw_logvar.add_(pw.logvar_shift)
+        pw.to_raw_units_(mean, raw_logvar)  # in place on the fp32 copy
         (std,) = self._workspace(pw, "std", groups, rows, [self.out_dim], th.float32)
         th.sub(raw_logvar, pw.max_logvar, out=std)
         std.sigmoid_().mul_(pw.max_var).add_(pw.min_var).sqrt_()
@@ -448,17 +451,17 @@ class ProbabilisticEnsemble(nn.Module):
         with th.no_grad():
             first_weights, first_biases = self.weights[0], self.biases[0]
             input_ratio = self.input_std / input_std
-            kept = _moderate(input_ratio, (self.input_mean - input_mean) / input_std)
-            shift = th.where(kept, (self.input_mean - input_mean) / input_std, th.zeros_like(input_ratio))
-            first_biases.add_(th.matmul(shift.unsqueeze(0), first_weights))
-            first_weights.mul_(th.where(kept, input_ratio, th.ones_like(input_ratio)).reshape(1, -1, 1))
+            input_shift = (self.input_mean - input_mean) / input_std
+            kept = _moderate(input_ratio, input_shift)
+            first_biases.add_(th.matmul(th.where(kept, input_shift, 0.0).unsqueeze(0), first_weights))
+            first_weights.mul_(th.where(kept, input_ratio, 1.0).reshape(1, -1, 1))
             k = self.out_dim
             head_weights, head_biases = self.weights[-1], self.biases[-1]
             ratio = target_std / self.target_std
-            kept = _moderate(ratio, (target_mean - self.target_mean) / self.target_std)
-            ratio = th.where(kept, ratio, th.ones_like(ratio))
-            head_shift = th.where(kept, (target_mean - self.target_mean) / self.target_std, th.zeros_like(ratio))
-            head_biases[..., :k] = head_biases[..., :k] * ratio + head_shift
+            head_shift = (target_mean - self.target_mean) / self.target_std
+            kept = _moderate(ratio, head_shift)
+            ratio = th.where(kept, ratio, 1.0)
+            head_biases[..., :k] = head_biases[..., :k] * ratio + th.where(kept, head_shift, 0.0)
             head_weights[..., :k] *= ratio
             constant = (self.target_std <= CONSTANT_STD).reshape(-1)
             head_biases[..., :k][..., constant] = 0.0

@@ -220,6 +220,8 @@ class PSMPC(BaseAlgorithm):
     policy: MPCPolicy
     policy_class: type[MPCPolicy]
     replay_buffer: TransitionBuffer
+    _actor_episodes_left: np.ndarray  # per env, set by _fit_schedule_to
+    _planned_in_episode: np.ndarray
 
     def __init__(
         self,
@@ -538,15 +540,7 @@ class PSMPC(BaseAlgorithm):
         policy_kwargs["plan_with_actor"] = self.plan_with_actor
         policy_kwargs["exploration"] = self.exploration  # what predict(deterministic=False) plans with
         policy_kwargs.update(user_kwargs)
-        n_envs = self.n_envs
-        saved_alternation = getattr(self, "_actor_episodes_left", None)  # set by load: resume where it was
-        if saved_alternation is None or len(saved_alternation) != n_envs:
-            self._actor_episodes_left = np.zeros(n_envs, dtype=np.int64)
-        # Whether the planner acted in each env's current episode: one of random actions only is no MPC episode.
-        # Saved, so that an MPC episode cut by the reset after load moves the env on to its actor episode.
-        saved_planned = getattr(self, "_planned_in_episode", None)
-        if saved_planned is None or len(saved_planned) != n_envs:
-            self._planned_in_episode = np.zeros(n_envs, dtype=bool)
+        self._fit_schedule_to(self.n_envs)
         self.policy = self.policy_class(self.observation_space, self.action_space, self.lr_schedule, **policy_kwargs)
         self.policy = self.policy.to(self.device)
         if self.policy.planning_dtype == "bfloat16" and self.device.type == "cpu" and not cpu_has_native_bf16():
@@ -586,10 +580,7 @@ class PSMPC(BaseAlgorithm):
         assert self.env is not None
         if self._plan_state is None or len(self._plan_state[0]) != self.env.num_envs:
             self._plan_state = self.policy.initial_state(self.env.num_envs)
-        if len(self._actor_episodes_left) != self.env.num_envs:
-            self._actor_episodes_left = np.zeros(self.env.num_envs, dtype=np.int64)
-        if len(self._planned_in_episode) != self.env.num_envs:
-            self._planned_in_episode = np.zeros(self.env.num_envs, dtype=bool)
+        self._fit_schedule_to(self.env.num_envs)
         if env_was_reset:
             # The episode stored last was cut by that reset: mark its end, or recent_episodes (the final
             # relabelling) would join it to the next one. The new episodes get a member and a plan of their own
@@ -750,7 +741,6 @@ class PSMPC(BaseAlgorithm):
             new_obs_raw, rewards_raw = cast(np.ndarray, new_obs), rewards
         next_obs = np.array(new_obs_raw, dtype=np.float32, copy=True)
         lost = np.zeros(self.env.num_envs, dtype=bool)  # transitions whose raw next state cannot be known
-        i: int
         for i, done in enumerate(dones):
             if done and infos[i].get("terminal_observation") is not None:
                 terminal = infos[i]["terminal_observation"]
@@ -788,6 +778,17 @@ class PSMPC(BaseAlgorithm):
         # the step's transition and the episode it may end, so the resumed run refits (or switches to the actor)
         # where the live one does. When it stops learn, nothing of the step is lost either.
         return callback.on_step()
+
+    def _fit_schedule_to(self, n_envs: int) -> None:
+        """Per-env schedule state of Algorithm 2 for ``n_envs`` envs: kept where it is for as many (restored by load,
+        so a run resumes where it was), a fresh schedule otherwise."""
+        # _actor_episodes_left: actor episodes before the env's next MPC episode. _planned_in_episode: whether the
+        # planner acted in the env's current episode (one of random actions only is no MPC episode); saved, so that
+        # an MPC episode cut by the reset after load moves the env on to its actor episode.
+        for name, dtype in (("_actor_episodes_left", np.int64), ("_planned_in_episode", bool)):
+            saved = getattr(self, name, None)
+            if saved is None or len(saved) != n_envs:
+                setattr(self, name, np.zeros(n_envs, dtype=dtype))
 
     def _end_episodes(self, ended: np.ndarray) -> None:
         """Move the envs whose episode ended on in the schedule of Algorithm 2."""
