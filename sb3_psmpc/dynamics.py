@@ -35,6 +35,9 @@ MAX_REEXPRESSED_RATIO = 10.0
 MAX_REEXPRESSED_SHIFT = 3.0
 # A normaliser dim whose std is below this counts as constant: inputs keep scale 1, targets take it as their scale.
 CONSTANT_STD = 1e-6
+#: Largest ``|input_mean / input_std|`` whose normaliser fp32 planning folds into the first layer (see
+#: :meth:`ProbabilisticEnsemble.planning_weights`): up to it the fold's rounding stays below ~1e-4 of an input's std.
+MAX_FOLDED_INPUT_OFFSET = 1e3
 
 _ACTIVATIONS: dict[str, Callable[[th.Tensor], th.Tensor]] = {"silu": F.silu, "relu": F.relu, "tanh": th.tanh, "elu": F.elu}
 # In place, for the rollout buffers: no new hidden-sized tensor per layer and step.
@@ -272,8 +275,9 @@ class ProbabilisticEnsemble(nn.Module):
         """Weights for rollouts, one group per entry of ``member_index`` (shape ``(G,)``).
 
         In fp32 the input normaliser is folded into the first layer, which is exact:
-        ``((x - m) / s) W + b = x (W / s^T) + (b - (m / s) W)``; in a lower precision it is applied in fp32 before
-        the cast (see :attr:`PlanningWeights.input_mean`). In fp32 the target normaliser is folded into the head:
+        ``((x - m) / s) W + b = x (W / s^T) + (b - (m / s) W)``, unless an input's ``|m / s|`` exceeds
+        :data:`MAX_FOLDED_INPUT_OFFSET`; otherwise (and in a lower precision) it is applied in fp32 before the first
+        layer (see :attr:`PlanningWeights.input_mean`). In fp32 the target normaliser is folded into the head:
         the mean columns are scaled by ``s_t`` and shifted by ``m_t``, and ``2 log s_t`` is added to the
         log-variance columns' bias; in a lower precision the head's output is de-standardised in fp32 after it
         (see :attr:`PlanningWeights.target_mean`). Either way ``2 log s_t`` is added to both soft bounds, which
@@ -282,7 +286,11 @@ class ProbabilisticEnsemble(nn.Module):
         with th.no_grad():
             w0 = self.weights[0][member_index]
             b0 = self.biases[0][member_index]
-            fold_inputs = dtype == th.float32
+            # The fold's two terms grow with |m / s| and cancel: in fp32 their rounding is ~6e-8 |m / s| in
+            # standardised units, so an input whose mean is far off in units of its tiny spread is standardised first.
+            offset = float((self.input_mean / self.input_std).abs().max()) if self.in_dim else 0.0
+            fold_inputs = dtype == th.float32 and offset <= MAX_FOLDED_INPUT_OFFSET
+            fold_head = dtype == th.float32
             if fold_inputs:  # b0 first: it needs the unfolded w0
                 b0 = b0 - th.matmul((self.input_mean / self.input_std).unsqueeze(0), w0)
                 w0 = w0 * (1.0 / self.input_std).reshape(1, -1, 1)
@@ -290,7 +298,7 @@ class ProbabilisticEnsemble(nn.Module):
             biases = [b0] + [b[member_index] for b in list(self.biases)[1:]]
             scale, shift = self.target_std, self.target_mean
             log_var_shift = 2.0 * th.log(scale)
-            if fold_inputs:
+            if fold_head:
                 head_w, head_b = weights[-1], biases[-1]
                 weights[-1] = th.cat([head_w[..., : self.out_dim] * scale, head_w[..., self.out_dim :]], dim=-1)
                 biases[-1] = th.cat(
@@ -307,9 +315,9 @@ class ProbabilisticEnsemble(nn.Module):
                 dtype=dtype,
                 input_mean=None if fold_inputs else self.input_mean.detach().clone(),
                 input_inv_std=None if fold_inputs else (1.0 / self.input_std).detach(),
-                target_mean=None if fold_inputs else shift.detach().clone(),
-                target_std=None if fold_inputs else scale.detach().clone(),
-                logvar_shift=None if fold_inputs else log_var_shift.detach().clone(),
+                target_mean=None if fold_head else shift.detach().clone(),
+                target_std=None if fold_head else scale.detach().clone(),
+                logvar_shift=None if fold_head else log_var_shift.detach().clone(),
                 deterministic=not bool(self.learns_variance),
             )
 

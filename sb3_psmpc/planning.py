@@ -199,7 +199,9 @@ class TrajectoryEvaluator:
                 n_groups if mode != "expectation" else 1, n_envs, n_cand, per_member, obs_dim
             )
             state = state.reshape(state.shape[0], -1, obs_dim)
-        state = state.contiguous()
+        # A copy, never a view of obs: with one row per group the expand above is obs itself, and the state buffers
+        # are swapped and written in place every step (the caller's observation would move with the rollout).
+        state = state.clone(memory_format=th.contiguous_format)
         pw = weights if weights is not None else self.prepare_weights(members, device)
         n_rows_groups, group_rows = state.shape[0], state.shape[1]
         rows = n_rows_groups * group_rows

@@ -344,3 +344,20 @@ def test_a_dim_whose_delta_never_varies_is_predicted_as_that_constant_with_no_sp
             plan_mean, plan_std = ens.rollout_mean_std(pw, th.cat([o, a], dim=-1).unsqueeze(0).expand(3, -1, -1))
         th.testing.assert_close(plan_mean[..., 2:], th.tensor([0.0, 0.05]).expand_as(plan_mean[..., 2:]), rtol=0, atol=atol)
         assert float(plan_std[..., 2:].max()) < 1e-5
+
+
+def test_fp32_planning_weights_stay_exact_for_an_input_far_from_its_mean_in_units_of_its_spread() -> None:
+    # Folding ((x - m) / s) W + b into x (W / s) + (b - (m / s) W) cancels two terms of size |m / s| |W|: at
+    # m / s = 3e6 the fp32 fold was 36% of the prediction's spread off predict. Such an input is standardised first.
+    th.manual_seed(0)
+    ens = ProbabilisticEnsemble(2, 1, ensemble_size=2, hidden_sizes=(32,))
+    with th.no_grad():
+        ens.input_mean[0, 0], ens.input_std[0, 0] = 300.0, 1e-4
+        ens.target_std.fill_(0.1)
+    x = th.stack([300.0 + 1e-4 * th.randn(200), th.randn(200)], -1)
+    u = th.randn(200, 1)
+    with th.no_grad():
+        reference, _ = ens.predict(x, u)
+        weights = ens.planning_weights(th.arange(2), th.float32)
+        planned, _ = ens.rollout_step(weights, th.cat([x, u], -1).unsqueeze(0).expand(2, -1, -1).contiguous())
+    assert float((planned - reference).abs().max() / reference.std()) < 1e-4

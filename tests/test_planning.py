@@ -344,3 +344,26 @@ def test_risk_aversion_scores_mean_minus_std_of_the_members_returns() -> None:
 def test_risk_aversion_refuses_negative_nan_or_a_single_path(kappa: float, propagation: str) -> None:
     with pytest.raises(ValueError, match="risk_aversion"):
         TrajectoryEvaluator(constant_ensemble(), lambda o, a, n: o[:, 0], None, 2, propagation, risk_aversion=kappa)
+
+
+@pytest.mark.parametrize(
+    "ensemble_size, num_particles, propagation, members",
+    [(3, 1, "expectation", th.tensor([1])), (3, 1, "expectation", None), (1, 1, "tsinf", None)],
+    ids=["fixed-member-one-particle", "expectation", "one-member-one-particle"],
+)
+def test_evaluating_one_row_per_group_leaves_the_callers_observation_as_it_was(
+    ensemble_size: int, num_particles: int, propagation: str, members: th.Tensor | None
+) -> None:
+    # One candidate with one particle per group: the expanded start state is a view of obs itself, which the
+    # rollout's in-place state buffers used to overwrite with predicted states (and so the next call planned from
+    # there: the same seed gave another return).
+    th.manual_seed(0)
+    ens = ProbabilisticEnsemble(2, 1, ensemble_size=ensemble_size, hidden_sizes=(8,))
+    evaluator = TrajectoryEvaluator(ens, lambda o, a, n: -(n**2).sum(-1), None, num_particles, propagation)
+    obs = th.tensor([[0.5, -0.25]])
+    sequences = th.zeros(1, 1, 3, 1)
+    with th.inference_mode():
+        first = evaluator.evaluate(obs, sequences, members, th.Generator().manual_seed(0))
+        second = evaluator.evaluate(obs, sequences, members, th.Generator().manual_seed(0))
+    assert obs.tolist() == [[0.5, -0.25]]
+    assert th.equal(first, second)
