@@ -35,6 +35,8 @@ from sb3_psmpc.planning import cpu_has_native_bf16, resolve_terminal_cost
 from sb3_psmpc.policies import EXPLORATIONS, LABEL_WARM_STARTS, ActorPolicy, MPCPolicy, PlanState, zip_member_names
 from sb3_psmpc.rewards import (
     GoalEnvReward,
+    RewardSpec,
+    changed_reward_kwargs,
     get_reward_spec,
     goal_layout,
     is_goal_space,
@@ -73,14 +75,17 @@ LABEL_SOURCES = ("buffer", "actor")
 FINAL_RELABEL_FITS = ("final", "kept")
 
 
-def _env_id(env: GymEnv | str | None) -> str | None:
-    if isinstance(env, str):
-        return env
+def _env_spec(env: GymEnv | str | None) -> Any:
+    """The gymnasium ``EnvSpec`` of an env (its first one for a VecEnv), or ``None``."""
+    if env is None or isinstance(env, str):
+        return None
     if isinstance(env, VecEnv):
-        spec = env.get_attr("spec", indices=[0])[0]
-    else:
-        spec = getattr(getattr(env, "unwrapped", env), "spec", None) or getattr(env, "spec", None)
-    return getattr(spec, "id", None)
+        return env.get_attr("spec", indices=[0])[0]
+    return getattr(getattr(env, "unwrapped", env), "spec", None) or getattr(env, "spec", None)
+
+
+def _env_id(env: GymEnv | str | None) -> str | None:
+    return env if isinstance(env, str) else getattr(_env_spec(env), "id", None)
 
 
 def _make_env(env_id: str) -> gym.Env:
@@ -280,6 +285,9 @@ class PSMPC(BaseAlgorithm):
         self._goal_layout: dict[str, slice] | None = None
         self._goal_reward_fn: GoalEnvReward | None = None
         env_id = _env_id(env)
+        # Made with another weight or healthy range than the id's (gym.make("Hopper-v5", ctrl_cost_weight=0.1)): the
+        # reward known by id is another one, so it is not planned with. Saved: a loaded model keeps its choice.
+        self._changed_reward_kwargs = changed_reward_kwargs(_env_spec(env))
         if isinstance(env, str) and _init_setup_model:
             env = _make_env(env)
         if isinstance(env, gym.Env) and is_goal_space(env.observation_space):
@@ -382,21 +390,47 @@ class PSMPC(BaseAlgorithm):
             self._setup_model()
 
     # ------------------------------------------------------------------ set-up
+    def _known_reward_spec(self) -> RewardSpec | None:
+        """The reward and termination known for the env's id, unless the env was made with settings they do not assume."""
+        return None if getattr(self, "_changed_reward_kwargs", None) else get_reward_spec(self.env_id)
+
     def _resolve_rewards(self) -> tuple[Any, Any, bool]:
-        spec = get_reward_spec(self.env_id)
+        spec = self._known_reward_spec()
         user_reward_fn = resolve_reward_fn(self.reward_fn)
         reward_fn = user_reward_fn if user_reward_fn is not None else (spec.reward_fn if spec else self._goal_reward_fn)
         user_termination_fn = resolve_termination_fn(self.termination_fn)
         termination_fn = user_termination_fn if user_termination_fn is not None else (spec.termination_fn if spec else None)
         learn_reward = self.learn_reward if self.learn_reward is not None else reward_fn is None
         if not learn_reward and reward_fn is None:
+            changed = getattr(self, "_changed_reward_kwargs", None)
+            none_known = (
+                f"the one known for this env id assumes other settings than the env was made with ({changed})"
+                if changed
+                else "none is registered for this env id"
+            )
             raise ValueError(
                 f"No reward function for env {self.env_id!r}: this model plans with a known reward (learn_reward=False; "
-                "a loaded model keeps the choice it was trained with, so its weights fit), but none is registered for "
-                "this env id and no reward_fn was given. Call sb3_psmpc.register_reward(...) first, or pass reward_fn= "
+                f"a loaded model keeps the choice it was trained with, so its weights fit), but {none_known} and no "
+                "reward_fn was given. Call sb3_psmpc.register_reward(...) first, or pass reward_fn= "
                 "(to PSMPC.load: custom_objects={'reward_fn': fn})."
             )
-        if learn_reward and self.learn_reward is None:
+        changed = getattr(self, "_changed_reward_kwargs", None)
+        known = get_reward_spec(self.env_id) if changed else None
+        if changed and known is not None:
+            consequences = []
+            if user_reward_fn is None and learn_reward:
+                consequences.append("the ensemble will LEARN the reward (no reward_fn= given)")
+            if user_termination_fn is None and known.termination_fn is not None:
+                consequences.append("the planner assumes no predicted state is terminal (no termination_fn= given)")
+            if consequences:
+                settings = ", ".join(f"{name}={value!r}" for name, value in changed.items())
+                warnings.warn(
+                    f"The env {self.env_id!r} was made with {settings}, but the reward and termination PSMPC knows for "
+                    f"this id assume its registered settings, so they are not used: {'; '.join(consequences)}. Pass "
+                    "functions for these settings (the defaults in sb3_psmpc.rewards are a start).",
+                    stacklevel=3,
+                )
+        elif learn_reward and self.learn_reward is None:
             warnings.warn(
                 f"No reward function is known for env {self.env_id!r} and none was given (reward_fn=...): the ensemble "
                 "will LEARN the reward, which plans worse than an exact one. Pass reward_fn, or register one with "
@@ -873,11 +907,25 @@ class PSMPC(BaseAlgorithm):
         another reward without a word. Exact rewards must match to float rounding; the approximate locomotion
         rewards (``rewards.py``) only to within half the rewards' spread, with a correlation of 0.9.
         """
-        spec = get_reward_spec(self.env_id)
-        if spec is None or self.reward_fn is not None or self.policy.learn_reward:
+        spec = self._known_reward_spec()
+        if spec is None:
+            return
+        inputs = tuple(th.as_tensor(x) for x in (data.obs, data.actions, data.next_obs))
+        if spec.termination_fn is not None and self.termination_fn is None:
+            with th.no_grad():
+                predicted_done = spec.termination_fn(*inputs).cpu().numpy().astype(bool)
+            wrong = int((predicted_done != data.terminated.astype(bool)).sum())
+            if wrong:
+                warnings.warn(
+                    f"The termination function PSMPC uses for {self.env_id!r} (looked up by env id) disagrees with the "
+                    f"env's own terminations on {wrong} of the first {len(predicted_done)} transitions: the env is "
+                    "probably wrapped or made with other settings. Pass termination_fn= for it.",
+                    stacklevel=2,
+                )
+        if self.reward_fn is not None or self.policy.learn_reward:
             return
         with th.no_grad():
-            predicted = spec.reward_fn(*(th.as_tensor(x) for x in (data.obs, data.actions, data.next_obs))).numpy()
+            predicted = spec.reward_fn(*inputs).numpy()
         error = np.abs(predicted - data.rewards)
         if spec.exact:
             bad, size = error.max() > 1e-4 * (1.0 + np.abs(data.rewards).max()), f"max |difference| {error.max():.4g}"
@@ -1256,6 +1304,8 @@ class PSMPC(BaseAlgorithm):
         if rewind is not None:
             cast(io.IOBase, path).seek(rewind)
         act_with = kwargs.pop("act_with", None)  # a property: SB3 would write it into __dict__, unread
+        if "_changed_reward_kwargs" not in (data or {}):
+            kwargs.setdefault("_changed_reward_kwargs", {})  # saved before it was: plan with the reward trained with
         model = super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
         if act_with is not None:
             model.act_with = act_with

@@ -1,10 +1,10 @@
 """Reward and termination functions the planner evaluates on predicted transitions.
 
 Each function is a batched torch function of ``(obs, action, next_obs)`` (shapes ``(N, obs_dim)``,
-``(N, act_dim)``, ``(N, obs_dim)``) returning shape ``(N,)``: float rewards, or bools for terminations. They are
-exact re-statements of the gymnasium envs' own rewards in terms of what the observation holds; where the
-observation lacks a quantity (the x position of the locomotion envs), the nearest observed one is used and
-``tests/test_rewards.py`` measures the difference.
+``(N, act_dim)``, ``(N, obs_dim)``, or more leading dims than ``N``) returning shape ``(N,)`` (the leading dims):
+float rewards, or bools for terminations. They are exact re-statements of the gymnasium envs' own rewards in terms
+of what the observation holds; where the observation lacks a quantity (the x position of the locomotion envs), the
+nearest observed one is used and ``tests/test_rewards.py`` measures the difference.
 
 Look-up is by env id (:func:`get_reward_spec`); a user ``reward_fn``/``termination_fn`` overrides; an env with
 neither makes the ensemble learn the reward (see ``PSMPC``).
@@ -26,6 +26,7 @@ __all__ = [
     "FIT_FILTERS",
     "PLANNING_TERMINATIONS",
     "get_reward_spec",
+    "changed_reward_kwargs",
     "register_reward",
     "resolve_reward_fn",
     "resolve_fit_filter",
@@ -58,28 +59,32 @@ class RewardSpec:
     termination_fn: TransitionFn | None = None
     note: str = "exact"
     exact: bool = True
+    #: The env's constructor arguments the two functions assume at their registered values (weights, healthy ranges,
+    #: the observation's layout): an env made with another value of one is not planned with them (see
+    #: :func:`changed_reward_kwargs`).
+    env_kwargs: tuple[str, ...] = ()
 
 
 # ---------------------------------------------------------------- classic control
 def pendulum_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
     # The env charges the state *before* the step: cost = theta^2 + 0.1 thdot^2 + 0.001 u^2, u clipped to +-2.
-    theta = th.atan2(obs[:, 1], obs[:, 0])
-    torque = action[:, 0].clamp(-2.0, 2.0)
-    return -(theta**2 + 0.1 * obs[:, 2] ** 2 + 0.001 * torque**2)
+    theta = th.atan2(obs[..., 1], obs[..., 0])
+    torque = action[..., 0].clamp(-2.0, 2.0)
+    return -(theta**2 + 0.1 * obs[..., 2] ** 2 + 0.001 * torque**2)
 
 
 def mountain_car_termination(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
-    return (next_obs[:, 0] >= 0.45) & (next_obs[:, 1] >= 0.0)
+    return (next_obs[..., 0] >= 0.45) & (next_obs[..., 1] >= 0.0)
 
 
 def mountain_car_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
     # +100 on reaching the flag, minus 0.1 a^2 on the (unclipped) action, as MountainCarContinuous-v0.
-    return 100.0 * mountain_car_termination(obs, action, next_obs).float() - 0.1 * action[:, 0] ** 2
+    return 100.0 * mountain_car_termination(obs, action, next_obs).float() - 0.1 * action[..., 0] ** 2
 
 
 # ---------------------------------------------------------------- MuJoCo v5
 def inverted_pendulum_termination(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
-    return (next_obs[:, 1].abs() > 0.2) | ~th.isfinite(next_obs).all(dim=-1)
+    return (next_obs[..., 1].abs() > 0.2) | ~th.isfinite(next_obs).all(dim=-1)
 
 
 def inverted_pendulum_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
@@ -97,19 +102,19 @@ def inverted_pendulum_centered_reward(obs: th.Tensor, action: th.Tensor, next_ob
     horizon rescued those models but not a fresh 3-seed sweep (``benchmarks/ip_planning_reward.py``,
     docs/benchmarks.md, fourth session). Evaluation still uses the env's reward.
     """
-    return inverted_pendulum_reward(obs, action, next_obs) - 0.1 * next_obs[:, 0] ** 2
+    return inverted_pendulum_reward(obs, action, next_obs) - 0.1 * next_obs[..., 0] ** 2
 
 
 def reacher_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
     # v5 charges the state after the step; next_obs[8:10] is fingertip - target in the plane. The control
     # weight is 1, the default of gymnasium's reacher_v5.py (its docstring says 0.1; the code, and so the env, 1).
-    return -next_obs[:, 8:10].norm(dim=-1) - 1.0 * (action**2).sum(dim=-1)
+    return -next_obs[..., 8:10].norm(dim=-1) - 1.0 * (action**2).sum(dim=-1)
 
 
 def _pusher_reward(action: th.Tensor, next_obs: th.Tensor, behind: float) -> th.Tensor:
     """Pusher-v5's reward with the tip's target ``behind`` m behind the object's centre, away from the goal (0: the
     object's centre itself, the env's own reward)."""
-    tips, obj, goal = next_obs[:, 14:17], next_obs[:, 17:20], next_obs[:, 20:23]
+    tips, obj, goal = next_obs[..., 14:17], next_obs[..., 17:20], next_obs[..., 20:23]
     reach = obj
     if behind:
         away = obj - goal
@@ -142,7 +147,7 @@ def _frame_velocity(obs: th.Tensor, next_obs: th.Tensor, index: int) -> th.Tenso
     # The locomotion envs reward (x_after - x_before) / dt over a frame of several substeps, but the x position
     # is not observed. The trapezoid rule on the observed start and end velocities estimates the mean velocity
     # over the frame better than the end velocity alone (tests/test_rewards.py measures both errors).
-    return 0.5 * (obs[:, index] + next_obs[:, index])
+    return 0.5 * (obs[..., index] + next_obs[..., index])
 
 
 def half_cheetah_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
@@ -152,8 +157,8 @@ def half_cheetah_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) 
 def hopper_termination(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
     # The env's |state| < 100 test is on the raw state; the observation clips the velocities to +-10, so that part
     # cannot fire here (nor, with realistic dynamics, in the env).
-    z, angle = next_obs[:, 0], next_obs[:, 1]
-    state_ok = ((next_obs[:, 1:] > -100.0) & (next_obs[:, 1:] < 100.0)).all(dim=-1)
+    z, angle = next_obs[..., 0], next_obs[..., 1]
+    state_ok = ((next_obs[..., 1:] > -100.0) & (next_obs[..., 1:] < 100.0)).all(dim=-1)
     healthy = state_ok & (z > 0.7) & (angle > -0.2) & (angle < 0.2)
     return ~healthy
 
@@ -164,7 +169,7 @@ def hopper_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.
 
 
 def walker_termination(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
-    z, angle = next_obs[:, 0], next_obs[:, 1]
+    z, angle = next_obs[..., 0], next_obs[..., 1]
     return ~((z > 0.8) & (z < 2.0) & (angle > -1.0) & (angle < 1.0))
 
 
@@ -179,16 +184,30 @@ def swimmer_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th
 
 _LOCOMOTION_NOTE = "approximate: mean of observed start/end x velocity for the env's finite difference over the frame"
 
+_CONTROL = ("ctrl_cost_weight",)
+_LOCOMOTION = ("forward_reward_weight", "ctrl_cost_weight", "exclude_current_positions_from_observation")
+_HEALTH = ("healthy_reward", "terminate_when_unhealthy", "healthy_z_range", "healthy_angle_range")
+
 REWARD_SPECS: dict[str, RewardSpec] = {
     "Pendulum-v1": RewardSpec(pendulum_reward, None),
-    "MountainCarContinuous-v0": RewardSpec(mountain_car_reward, mountain_car_termination),
+    "MountainCarContinuous-v0": RewardSpec(mountain_car_reward, mountain_car_termination, env_kwargs=("goal_velocity",)),
     "InvertedPendulum-v5": RewardSpec(inverted_pendulum_reward, inverted_pendulum_termination),
-    "Reacher-v5": RewardSpec(reacher_reward, None),
-    "Pusher-v5": RewardSpec(pusher_reward, None),
-    "HalfCheetah-v5": RewardSpec(half_cheetah_reward, None, _LOCOMOTION_NOTE, exact=False),
-    "Hopper-v5": RewardSpec(hopper_reward, hopper_termination, _LOCOMOTION_NOTE, exact=False),
-    "Walker2d-v5": RewardSpec(walker_reward, walker_termination, _LOCOMOTION_NOTE, exact=False),
-    "Swimmer-v5": RewardSpec(swimmer_reward, None, _LOCOMOTION_NOTE, exact=False),
+    "Reacher-v5": RewardSpec(reacher_reward, None, env_kwargs=("reward_dist_weight", "reward_control_weight")),
+    "Pusher-v5": RewardSpec(
+        pusher_reward, None, env_kwargs=("reward_near_weight", "reward_dist_weight", "reward_control_weight")
+    ),
+    "HalfCheetah-v5": RewardSpec(half_cheetah_reward, None, _LOCOMOTION_NOTE, exact=False, env_kwargs=_LOCOMOTION),
+    "Hopper-v5": RewardSpec(
+        hopper_reward,
+        hopper_termination,
+        _LOCOMOTION_NOTE,
+        exact=False,
+        env_kwargs=(*_LOCOMOTION, *_HEALTH, "healthy_state_range"),
+    ),
+    "Walker2d-v5": RewardSpec(
+        walker_reward, walker_termination, _LOCOMOTION_NOTE, exact=False, env_kwargs=(*_LOCOMOTION, *_HEALTH)
+    ),
+    "Swimmer-v5": RewardSpec(swimmer_reward, None, _LOCOMOTION_NOTE, exact=False, env_kwargs=_LOCOMOTION),
 }
 
 
@@ -233,7 +252,7 @@ def inverted_pendulum_rail_termination(obs: th.Tensor, action: th.Tensor, next_o
     env does not end it there, but a pole is seldom saved once the cart hits the rail. On a model that balances,
     this termination cost nothing (500 of 500 steps in 5 episodes; docs/benchmarks.md, seventeenth session).
     """
-    near_rail = next_obs[:, 0].abs() >= INVERTED_PENDULUM_FIT_EDGE
+    near_rail = next_obs[..., 0].abs() >= INVERTED_PENDULUM_FIT_EDGE
     return inverted_pendulum_termination(obs, action, next_obs) | near_rail
 
 
@@ -299,14 +318,21 @@ def resolve_actor_features(obs_features: ObsFeatureFn | str | None) -> ObsFeatur
 
 
 def register_reward(
-    env_id: str, reward_fn: TransitionFn, termination_fn: TransitionFn | None = None, note: str = "", exact: bool = False
+    env_id: str,
+    reward_fn: TransitionFn,
+    termination_fn: TransitionFn | None = None,
+    note: str = "",
+    exact: bool = False,
+    env_kwargs: tuple[str, ...] = (),
 ) -> None:
     """Make ``PSMPC`` plan with ``reward_fn`` (and ``termination_fn``) whenever it meets ``env_id``.
 
     :param exact: ``reward_fn`` is the env's reward to float rounding, so the first fit checks it strictly; by default
         it is checked as an approximation (see :class:`RewardSpec`)
+    :param env_kwargs: the env's constructor arguments the functions assume at their registered values: ``PSMPC``
+        does not use them for an env made with another value of one of these
     """
-    REWARD_SPECS[env_id] = RewardSpec(reward_fn, termination_fn, note or "registered by user", exact)
+    REWARD_SPECS[env_id] = RewardSpec(reward_fn, termination_fn, note or "registered by user", exact, tuple(env_kwargs))
 
 
 def get_reward_spec(env_id: str | None) -> RewardSpec | None:
@@ -317,6 +343,48 @@ def get_reward_spec(env_id: str | None) -> RewardSpec | None:
         # Our own envs register their rewards when their module is imported.
         import sb3_psmpc.envs  # noqa: F401
     return REWARD_SPECS.get(env_id)
+
+
+def changed_reward_kwargs(env_spec: Any) -> dict[str, Any]:
+    """The constructor arguments of ``env_spec`` (a gymnasium ``EnvSpec``, as ``env.spec`` gives) that the known
+    reward of its id assumes (:attr:`RewardSpec.env_kwargs`) and that it sets to other values than its id's
+    registration does (the registered kwargs, else the env class's defaults): ``{name: value}``, empty when the known
+    reward applies (or there is none).
+
+    ``gym.make("Hopper-v5", ctrl_cost_weight=0.1)`` returns ``{"ctrl_cost_weight": 0.1}``: the id alone would plan
+    with the default weight of 1e-3.
+    """
+    env_id = getattr(env_spec, "id", None)
+    spec = get_reward_spec(env_id)
+    made_with = getattr(env_spec, "kwargs", None) or {}
+    if spec is None or not spec.env_kwargs or not any(name in made_with for name in spec.env_kwargs):
+        return {}
+    import inspect
+
+    import gymnasium as gym
+    from gymnasium.envs.registration import load_env_creator
+
+    registered = gym.spec(env_id)  # type: ignore[arg-type]
+    creator = load_env_creator(registered.entry_point) if isinstance(registered.entry_point, str) else registered.entry_point
+    try:
+        parameters = inspect.signature(creator).parameters  # type: ignore[arg-type]
+    except (TypeError, ValueError):  # a creator without a signature: only the registered kwargs are known
+        parameters = {}  # type: ignore[assignment]
+    defaults = {name: p.default for name, p in parameters.items() if p.default is not inspect.Parameter.empty}
+    assumed = {**defaults, **registered.kwargs}
+    return {
+        name: made_with[name]
+        for name in spec.env_kwargs
+        if name in made_with and (name not in assumed or not _same_setting(made_with[name], assumed[name]))
+    }
+
+
+def _same_setting(a: Any, b: Any) -> bool:
+    try:
+        a_array, b_array = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    except (TypeError, ValueError):
+        return bool(a == b)
+    return a_array.shape == b_array.shape and bool(np.all(a_array == b_array))
 
 
 # ---------------------------------------------------------------- GoalEnv (gymnasium-robotics)

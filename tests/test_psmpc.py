@@ -650,11 +650,47 @@ def test_our_arm_gets_the_exact_reward_check_and_is_made_from_its_id_without_imp
     with warnings.catch_warnings():
         warnings.filterwarnings("error", message=".*does not reproduce the rewards.*")
         model.learn(60)
-    # Twice the control cost: off by ~0.02 a step against a reward std of ~0.3. The approximate (locomotion)
-    # check lets that through; the arm's reward is exact, so it must not.
-    heavier = gym.make("sb3_psmpc/Arm7DoFReach-v0", ctrl_cost_weight=0.02)
+    # 2% more reward: off by ~0.02 a step against a reward std of ~0.3. The approximate (locomotion) check lets
+    # that through; the arm's reward is exact, so it must not.
+    from gymnasium.wrappers import TransformReward
+
+    scaled = TransformReward(gym.make("sb3_psmpc/Arm7DoFReach-v0"), lambda r: 1.02 * float(r))
     with pytest.warns(UserWarning, match="does not reproduce the rewards"):
-        PSMPC("MlpPolicy", heavier, seed=0, **tiny_kwargs).learn(60)
+        PSMPC("MlpPolicy", scaled, seed=0, **tiny_kwargs).learn(60)
+
+
+def test_an_env_made_with_another_control_weight_is_not_planned_with_the_ids_reward(tiny_kwargs, tmp_path) -> None:
+    # gym.make("Hopper-v5", ctrl_cost_weight=0.1) kept the id's reward (weight 1e-3) and its termination, with no
+    # word: the first fit's loose check of the locomotion rewards let a 100x weight through.
+    hopper = gym.make("Hopper-v5", ctrl_cost_weight=0.1)
+    with pytest.warns(UserWarning, match=r"made with ctrl_cost_weight=0\.1.*LEARN the reward.*no predicted state is terminal"):
+        model = PSMPC("MlpPolicy", hopper, seed=0, **tiny_kwargs)
+    assert model.policy.learn_reward and model.policy.planner.evaluator.termination_fn is None
+    model.save(tmp_path / "hopper.zip")
+    with pytest.warns(UserWarning, match="made with ctrl_cost_weight"):
+        loaded = PSMPC.load(tmp_path / "hopper.zip")  # no env: the file keeps the choice
+    assert loaded.policy.learn_reward and loaded.policy.planner.evaluator.termination_fn is None
+    # The user's own reward for these settings: only the termination is then unknown.
+    with pytest.warns(UserWarning, match="no termination_fn= given") as caught:
+        model = PSMPC("MlpPolicy", hopper, reward_fn=lambda o, a, n: -(a**2).sum(-1), seed=0, **tiny_kwargs)
+    assert not any("LEARN" in str(w.message) for w in caught) and not model.policy.learn_reward
+    # The default weight given by name is the id's own setting: its reward applies.
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        model = PSMPC("MlpPolicy", gym.make("Hopper-v5", ctrl_cost_weight=1e-3, reset_noise_scale=0.01), **tiny_kwargs)
+    assert not model.policy.learn_reward and model.policy.planner.evaluator.termination_fn is not None
+
+
+def test_a_termination_that_disagrees_with_the_envs_warns_at_the_first_fit(tiny_kwargs) -> None:
+    class NeverTerminates(gym.Wrapper):
+        def step(self, action):  # type: ignore[no-untyped-def]
+            obs, reward, _, truncated, info = self.env.step(action)
+            return obs, reward, False, truncated, info
+
+    with pytest.warns(UserWarning, match="disagrees with the env's own terminations"):
+        PSMPC("MlpPolicy", NeverTerminates(gym.make("InvertedPendulum-v5")), seed=0, **tiny_kwargs).learn(60)
 
 
 def test_save_load_roundtrip_identical_actions_and_continue(tiny_kwargs, tmp_path) -> None:

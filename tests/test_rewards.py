@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch as th
 
-from sb3_psmpc.rewards import REWARD_SPECS, get_reward_spec
+from sb3_psmpc.rewards import REWARD_SPECS, changed_reward_kwargs, get_reward_spec
 
 #: The smallest planner: these tests only look at which functions a model was built with.
 ONE_MEMBER: dict[str, Any] = dict(ensemble_size=1, num_particles=1, population_size=8, num_elites=2)
@@ -169,3 +169,46 @@ def test_the_inverted_pendulum_rail_termination_is_named_and_ends_plans_where_th
     assert inverted_pendulum_rail_termination(*(th.as_tensor(x) for x in (obs, np.zeros((len(cart), 1)), next_obs))).all()
     with pytest.raises(ValueError, match="Unknown termination_fn name"):
         PSMPC("MlpPolicy", "InvertedPendulum-v5", termination_fn="no-such-termination")
+
+
+@pytest.mark.parametrize(
+    "env_id, kwargs, changed",
+    [
+        ("Hopper-v5", {"ctrl_cost_weight": 0.1}, {"ctrl_cost_weight": 0.1}),
+        ("Hopper-v5", {"terminate_when_unhealthy": False}, {"terminate_when_unhealthy": False}),
+        ("Hopper-v5", {"healthy_z_range": (0.7, float("inf"))}, {}),  # the default, given by name
+        ("Hopper-v5", {"reset_noise_scale": 0.1}, {}),  # changes the start states, not the reward
+        ("Walker2d-v5", {"healthy_z_range": (1.0, 2.0)}, {"healthy_z_range": (1.0, 2.0)}),
+        ("Swimmer-v5", {"ctrl_cost_weight": 0.1}, {"ctrl_cost_weight": 0.1}),
+        (
+            "HalfCheetah-v5",
+            {"exclude_current_positions_from_observation": False},
+            {"exclude_current_positions_from_observation": False},
+        ),
+        ("Reacher-v5", {"reward_control_weight": 0.5}, {"reward_control_weight": 0.5}),
+        ("MountainCarContinuous-v0", {"goal_velocity": 0.05}, {"goal_velocity": 0.05}),
+        ("Pendulum-v1", {"g": 9.0}, {}),  # the dynamics, not the reward
+    ],
+)
+def test_changed_reward_kwargs_names_the_settings_the_known_reward_does_not_assume(
+    env_id: str, kwargs: dict[str, Any], changed: dict[str, Any]
+) -> None:
+    assert changed_reward_kwargs(gym.make(env_id, **kwargs).spec) == changed
+
+
+@pytest.mark.parametrize("env_id", sorted(REWARD_SPECS))
+def test_known_rewards_keep_extra_leading_dims(env_id: str) -> None:
+    # Indexed with [:, i], a (2, 5, D) batch gave Pendulum's reward the shape (2, 3) and MountainCar's (2, 2):
+    # values of the wrong rows, silently. Each leading index must score as its own flat batch does.
+    spec = REWARD_SPECS[env_id]
+    env = gym.make(env_id)
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    gen = th.Generator().manual_seed(0)
+    obs, next_obs = th.randn(2, 5, obs_dim, generator=gen), th.randn(2, 5, obs_dim, generator=gen)
+    action = th.randn(2, 5, act_dim, generator=gen)
+    for fn in (spec.reward_fn, spec.termination_fn):
+        if fn is None:
+            continue
+        batched = fn(obs, action, next_obs)
+        flat = fn(obs.reshape(10, -1), action.reshape(10, -1), next_obs.reshape(10, -1))
+        assert batched.shape == (2, 5) and th.equal(batched.reshape(10), flat)

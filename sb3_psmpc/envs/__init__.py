@@ -51,8 +51,15 @@ def _register_rewards() -> None:
     # Our envs' rewards are exact batched torch functions: tell the planner about them by env id.
     from sb3_psmpc.rewards import register_actor_features, register_reward
 
-    register_reward(ARM_REACH_ID, arm_reward, None, "exact: batched forward kinematics in torch", exact=True)
-    register_reward(POINT_MASS_ID, point_mass_reward, None, "exact", exact=True)
+    register_reward(
+        ARM_REACH_ID,
+        arm_reward,
+        None,
+        "exact: batched forward kinematics in torch",
+        exact=True,
+        env_kwargs=("ctrl_cost_weight",),
+    )
+    register_reward(POINT_MASS_ID, point_mass_reward, None, "exact", exact=True, env_kwargs=("ctrl_cost_weight",))
     register_actor_features("arm_fingertip_to_goal", arm_fingertip_to_goal, arm_fingertip_to_goal_numpy)
 
 
