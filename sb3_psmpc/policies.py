@@ -748,6 +748,8 @@ class ActorPolicy(BasePolicy):
         spends ~10x the MLP's own time on tensor conversion and checks for one observation. The weights are
         copied to NumPy once and again only after they change (``fit``, ``load_state_dict``).
         """
+        if not isinstance(observation, (dict, th.Tensor)):
+            observation = np.asarray(observation)  # a list too: checked and on the NumPy path like an array
         if isinstance(observation, np.ndarray) and not np.isfinite(observation).all():
             raise ValueError(f"The observation given to the actor holds NaN or inf: {observation}")
         obs_shape = self.observation_space.shape

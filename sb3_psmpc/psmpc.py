@@ -53,6 +53,8 @@ _COUNT_SETTINGS = {
     "ensemble_size": 1,
     "horizon": 1,
     "population_size": 1,
+    "num_elites": 1,
+    "buffer_size": MIN_FIT_TRANSITIONS,  # fewer: SB3 keeps one row, the model never fits and learn acts randomly
     "cem_iterations": 1,
     "num_particles": 1,
     "batch_size": 1,
@@ -227,6 +229,35 @@ class PSMPC(BaseAlgorithm):
     replay_buffer: TransitionBuffer
     _actor_episodes_left: np.ndarray  # per env, set by _fit_schedule_to
     _planned_in_episode: np.ndarray
+    #: Settings the policy is built from: set on a built model, the live planner would go on without them while
+    #: save wrote them, so the loaded model planned otherwise (or, for ensemble_size, failed to load).
+    _BUILT_INTO_POLICY: ClassVar[frozenset[str]] = frozenset(
+        {
+            "ensemble_size",
+            "horizon",
+            "population_size",
+            "num_elites",
+            "cem_iterations",
+            "num_particles",
+            "propagation",
+            "optimizer",
+            "planning_dtype",
+            "terminal_cost",
+            "plan_with_actor",
+            "distill",
+            "buffer_size",
+            "policy_kwargs",
+        }
+    )
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        if name in self._BUILT_INTO_POLICY and "policy" in self.__dict__:
+            raise AttributeError(
+                f"{name} is built into this model's planner and networks when it is made: setting it now would not "
+                f"change how it plans, only what save() writes. Pass it to the constructor, or to "
+                f"{type(self).__name__}.load(path, {name}=...)"
+            )
+        super().__setattr__(name, value)
 
     def __init__(
         self,
@@ -445,8 +476,12 @@ class PSMPC(BaseAlgorithm):
         """Call a user function on a small batch so that a wrong shape fails now, not mid-training."""
         assert isinstance(self.observation_space, spaces.Box) and isinstance(self.action_space, spaces.Box)
         n = 4
-        obs = th.as_tensor(np.stack([self.observation_space.sample() for _ in range(n)]), dtype=th.float32, device=self.device)
-        act = th.as_tensor(np.stack([self.action_space.sample() for _ in range(n)]), dtype=th.float32, device=self.device)
+        # A generator of its own: sampling the spaces would move the random phase's actions for this seed.
+        rng = np.random.default_rng(0)
+        obs_np = rng.standard_normal((n, *self.observation_space.shape))
+        act_np = rng.uniform(self.action_space.low, self.action_space.high, (n, *self.action_space.shape))
+        obs = th.as_tensor(obs_np, dtype=th.float32, device=self.device)
+        act = th.as_tensor(act_np, dtype=th.float32, device=self.device)
         out = reward_fn(obs, act, obs.clone())
         if not isinstance(out, th.Tensor) or tuple(out.shape) != (n,):
             shape = tuple(out.shape) if isinstance(out, th.Tensor) else type(out).__name__

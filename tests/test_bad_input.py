@@ -179,6 +179,8 @@ def test_nan_observation_to_the_actor_is_refused(tiny_kwargs) -> None:
             model.predict(nan_obs, deterministic=deterministic)
         with pytest.raises(ValueError, match="holds NaN or inf"):
             model.actor.predict(nan_obs[None], deterministic=deterministic)
+        with pytest.raises(ValueError, match="holds NaN or inf"):  # a list went past the check, to [nan] or torch
+            model.predict(nan_obs.tolist(), deterministic=deterministic)
 
 
 def test_episode_start_of_the_wrong_length_is_named(tiny_kwargs) -> None:
@@ -424,6 +426,32 @@ def test_sizes_below_one_are_refused(name: str) -> None:
     with pytest.raises(ValueError, match=f"{name} must be an int >= 1, got 0"):
         too_small: dict[str, Any] = {name: 0}
         PSMPC("MlpPolicy", "Pendulum-v1", **too_small)
+
+
+@pytest.mark.parametrize(
+    "name, bad, least",
+    [("num_elites", 2.5, 1), ("num_elites", True, 1), ("buffer_size", 1, 2), ("buffer_size", 0, 2), ("buffer_size", -5, 2)],
+)
+def test_a_count_that_is_no_int_or_too_small_is_refused_at_construction(name: str, bad: Any, least: int) -> None:
+    # num_elites=2.5 failed at the first plan with torch's topk error; buffer_size <= 1 kept one transition, so
+    # the model never fitted and learn acted randomly for its whole budget without a word.
+    with pytest.raises(ValueError, match=f"{name} must be an int >= {least}, got {bad!r}"):
+        PSMPC("MlpPolicy", "Pendulum-v1", population_size=8, **{name: bad})
+
+
+def test_a_setting_built_into_the_planner_cannot_be_changed_on_a_built_model(tiny_kwargs, tmp_path) -> None:
+    # model.horizon = 15 left the live planner at 5 but was saved: the loaded model planned with 15 (and a changed
+    # ensemble_size made the file unloadable).
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, **tiny_kwargs)
+    for name, value in (("horizon", 15), ("ensemble_size", 3), ("num_particles", 4)):
+        with pytest.raises(
+            AttributeError, match=f"{name} is built into this model's planner.*load\\(path, {name}=\\.\\.\\.\\)"
+        ):
+            setattr(model, name, value)
+    model.learning_starts = 10  # read live by learn: still settable
+    model.save(tmp_path / "model.zip")
+    loaded = PSMPC.load(tmp_path / "model.zip", horizon=7)  # the way to plan with another horizon
+    assert loaded.horizon == 7 and loaded.policy.horizon == 7 and loaded.policy.planner.horizon == 7
 
 
 def test_a_model_of_another_algorithm_is_named_not_called_corrupt(tmp_path) -> None:

@@ -965,3 +965,16 @@ def test_a_replay_buffer_pickled_before_lost_transitions_were_tracked_still_load
     restored = pickle.loads(pickle.dumps(old))
     assert restored.num_transitions() == 30
     np.testing.assert_array_equal(restored.all_transitions().obs, model.replay_buffer.all_transitions().obs)
+
+
+def test_giving_the_known_reward_as_reward_fn_leaves_the_random_phase_of_the_seed_as_it_was(tiny_kwargs) -> None:
+    # The reward_fn / termination_fn shape probe sampled the spaces after the seed was set: the same seed then took
+    # other random actions when the same reward was passed by hand.
+    from sb3_psmpc.rewards import pendulum_reward
+
+    runs = []
+    for extra in ({}, {"reward_fn": pendulum_reward, "termination_fn": lambda o, a, n: th.zeros(len(o), dtype=th.bool)}):
+        model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, **{**tiny_kwargs, "learning_starts": 40}, **extra)
+        model.learn(30)
+        runs.append(model.replay_buffer.all_transitions().actions)
+    assert len(runs[0]) == 30 and np.array_equal(runs[0], runs[1])
