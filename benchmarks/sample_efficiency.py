@@ -26,6 +26,24 @@ TARGETS = {
 }
 
 
+def check_settings(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Write the sweep's settings into ``--out`` (``settings.json``), or refuse to go on with others than its runs'."""
+    settings = {"overrides": args.overrides, "n_eval_episodes": args.n_eval_episodes, "eval_points": args.eval_points}
+    path = os.path.join(args.out, "settings.json")
+    if os.path.exists(path):
+        with open(path) as file:
+            earlier = json.load(file)
+        differ = {key: (earlier.get(key), value) for key, value in settings.items() if earlier.get(key) != value}
+        if differ:
+            changes = ", ".join(f"{key}: {old!r} there, {new!r} here" for key, (old, new) in differ.items())
+            parser.error(f"{args.out} holds runs made with other settings ({changes}): pass another --out")
+    elif read_earlier_results(args.out):
+        print(f"{args.out} holds runs from before settings.json was written: resuming them with these settings")
+    os.makedirs(args.out, exist_ok=True)
+    with open(path, "w") as file:
+        json.dump(settings, file, indent=1)
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--envs", nargs="+", default=list(TARGETS))
@@ -55,15 +73,33 @@ def main(argv: list[str] | None = None) -> None:
         "--eval-points", type=int, default=2, help="evaluations per run, evenly spaced, the last at the budget"
     )
     args = parser.parse_args(argv)
+    for name in ("budget", "eval_points", "n_eval_episodes", "workers"):
+        if getattr(args, name) is not None and getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    unknown = [env_id for env_id in args.envs if env_id not in TARGETS]
+    if unknown and args.budget is None and not args.summarize_only:
+        parser.error(f"no budget is known for {unknown} (only for {list(TARGETS)}): pass --budget")
+    if not isinstance(args.overrides, dict):
+        parser.error(f"--overrides must be a JSON object of keyword arguments, got {args.overrides!r}")
 
     csv_path = os.path.join(args.out, "results.csv")
-    # Rows of an earlier (cut-short) sweep into the same folder are kept; finished runs are not repeated.
+    # Rows of an earlier (cut-short) sweep into the same folder are kept; finished runs are not repeated, so the
+    # folder's runs must have been made with these settings (a finished CEM run would stand for an iCEM one).
+    if not args.summarize_only:
+        check_settings(parser, args)
     previous = read_earlier_results(args.out)
 
-    def budget_of(env_id: str) -> int:
-        return args.budget if args.budget is not None else TARGETS[env_id][0]
+    def budget_of(env_id: str) -> int | None:
+        return args.budget if args.budget is not None else TARGETS.get(env_id, (None, None))[0]
 
-    finished = {(r.algo, r.env_id, r.seed) for r in previous if r.timesteps >= budget_of(r.env_id)}
+    def run_budget(env_id: str) -> int:  # an env of this sweep: checked above to have one
+        budget = budget_of(env_id)
+        assert budget is not None
+        return budget
+
+    finished = {
+        (r.algo, r.env_id, r.seed) for r in previous if budget_of(r.env_id) is not None and r.timesteps >= budget_of(r.env_id)
+    }
     if args.summarize_only:
         rows = previous
     else:
@@ -77,8 +113,8 @@ def main(argv: list[str] | None = None) -> None:
                 algo,
                 env_id,
                 seed,
-                budget_of(env_id),
-                budget_of(env_id) // args.eval_points,
+                run_budget(env_id),
+                run_budget(env_id) // args.eval_points,
                 args.n_eval_episodes,
                 dict(args.overrides) if algo != "sac" else {},
                 log_dir=args.log_dir,

@@ -222,8 +222,11 @@ class TimedEvalCallback(BaseCallback):
     def _on_step(self) -> bool:
         if self._deferred is not None:
             self.evaluate(self._deferred)  # no refit came since: the model is still the one of that step
-        # The budget's own evaluation waits until learn() returns (run_one), after learn's last fit.
-        if self.spec.eval_freq > 0 and self.n_calls % self.spec.eval_freq == 0 and self.num_timesteps < self.spec.budget:
+        # The budget's own evaluation waits until learn() returns (run_one), after learn's last fit; a multiple of
+        # eval_freq closer to the budget than half of it is left to that one (300 steps, eval_freq 42: 294 and 300
+        # were two evaluations of nearly one model, one more than the points asked for).
+        due = self.spec.eval_freq > 0 and self.n_calls % self.spec.eval_freq == 0
+        if due and self.spec.budget - self.num_timesteps >= self.spec.eval_freq / 2:
             if hasattr(self.model, "_refit_due"):
                 # PSMPC/MPC: an episode that ends here has not been fitted on yet; its refit comes before the next
                 # action, and the evaluation after it.

@@ -291,3 +291,66 @@ def test_the_oracle_planner_simulates_what_the_env_observes_from_the_harness_sta
     monkeypatch.setattr(oracle_planner, "deterministic_episode", episode)
     oracle_planner.main(["--env", "Pusher-v5", "--configs", "cem:8:2:1:3", "--episodes", "3", "--seed", "1000"])
     assert seeds == [1000, None, None]
+
+
+def test_a_budget_off_the_eval_grid_gets_the_evaluations_asked_for(monkeypatch) -> None:
+    # 300 steps, eval_freq 42 (7 points): 294 and 300 were both evaluated, eight points, two of nearly one model.
+    from sb3_psmpc import compare
+
+    monkeypatch.setattr(compare.TimedEvalCallback, "_evaluate_one", lambda self, *args: None)
+    seen: list[int] = []
+    evaluate = compare.TimedEvalCallback.evaluate
+
+    def recording_evaluate(self, timesteps=None) -> None:
+        seen.append(self.model.num_timesteps if timesteps is None else timesteps)
+        evaluate(self, timesteps)
+
+    monkeypatch.setattr(compare.TimedEvalCallback, "evaluate", recording_evaluate)
+    compare.run_one(RunSpec("sac", "Pendulum-v1", 0, 300, 42, 1, {}))
+    assert seen == [42, 84, 126, 168, 210, 252, 300]
+
+
+def _sample_efficiency(monkeypatch):  # type: ignore[no-untyped-def]
+    import pathlib
+
+    monkeypatch.syspath_prepend(str(pathlib.Path(__file__).parent.parent / "benchmarks"))
+    import sample_efficiency
+
+    return sample_efficiency
+
+
+def test_a_sweep_with_other_settings_does_not_take_the_folders_runs_for_its_own(tmp_path, monkeypatch, capsys) -> None:
+    # A finished CEM run in --out stood for the iCEM one: the resume keyed runs on (algo, env, seed) alone.
+    import sb3_psmpc.compare as compare
+
+    sample_efficiency = _sample_efficiency(monkeypatch)
+    ran: list[dict] = []
+
+    def fake_run(spec: RunSpec) -> list:
+        ran.append(spec.overrides)
+        return [compare.EvalRow(spec.algo, spec.env_id, spec.seed, spec.budget, 1.0, -150.0, 1.0)]
+
+    monkeypatch.setattr(compare, "run_one", fake_run)
+    argv = ["--algos", "psmpc", "--envs", "Pendulum-v1", "--seeds", "0", "--workers", "1", "--out", str(tmp_path)]
+    sample_efficiency.main(argv)
+    with pytest.raises(SystemExit):
+        sample_efficiency.main([*argv, "--overrides", '{"optimizer": "icem"}'])
+    assert "holds runs made with other settings (overrides: {} there, {'optimizer': 'icem'} here)" in capsys.readouterr().err
+    sample_efficiency.main(argv)  # the same settings resume (nothing left to run)
+    assert ran == [{}]
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--eval-points", "0"], "--eval-points must be >= 1"),
+        (["--budget", "0"], "--budget must be >= 1"),
+        (["--envs", "HalfCheetah-v5"], "no budget is known for ['HalfCheetah-v5']"),
+        (["--overrides", "[1]"], "--overrides must be a JSON object"),
+    ],
+)
+def test_the_sample_efficiency_script_refuses_bad_arguments_by_name(args, message, tmp_path, monkeypatch, capsys) -> None:
+    sample_efficiency = _sample_efficiency(monkeypatch)
+    with pytest.raises(SystemExit):
+        sample_efficiency.main(["--algos", "psmpc", "--seeds", "0", "--out", str(tmp_path), *args])
+    assert message in capsys.readouterr().err
