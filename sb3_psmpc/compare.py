@@ -21,9 +21,15 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
+from gymnasium import spaces
+from gymnasium.wrappers import FlattenObservation
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.monitor import Monitor
+
+from sb3_psmpc.rewards import is_goal_space
 
 __all__ = [
     "RunSpec",
@@ -165,7 +171,8 @@ def _make_model(spec: RunSpec, env: Any) -> Any:
     if spec.algo == "sac":
         from stable_baselines3 import SAC
 
-        return SAC("MlpPolicy", env, seed=spec.seed, tensorboard_log=spec.log_dir, **spec.overrides)
+        policy = "MultiInputPolicy" if isinstance(env.observation_space, spaces.Dict) else "MlpPolicy"  # a GoalEnv's
+        return SAC(policy, env, seed=spec.seed, tensorboard_log=spec.log_dir, **spec.overrides)
     raise ValueError(f"Unknown algo {spec.algo!r}; choose from {ALGOS}")
 
 
@@ -241,6 +248,17 @@ class TimedEvalCallback(BaseCallback):
             self.evaluate(self._deferred)
 
 
+def _register_robotics(env_id: str) -> None:
+    """Register gymnasium-robotics' envs (the ``robotics`` extra) when ``env_id`` is not known yet and they are there."""
+    if env_id in gym.registry:
+        return
+    try:
+        import gymnasium_robotics
+    except ImportError:
+        return  # gym.make names the unknown id
+    gym.register_envs(gymnasium_robotics)
+
+
 def run_one(spec: RunSpec) -> list[EvalRow]:
     """Train one algorithm on one env and seed; evaluate every ``eval_freq`` steps and at the end."""
     import torch as th
@@ -250,8 +268,16 @@ def run_one(spec: RunSpec) -> list[EvalRow]:
 
     if os.environ.get("SB3_PSMPC_THREADS"):
         th.set_num_threads(int(os.environ["SB3_PSMPC_THREADS"]))
-    env = make_vec_env(spec.env_id, n_envs=1, seed=spec.seed)
+    _register_robotics(spec.env_id)
+    env: Any = make_vec_env(spec.env_id, n_envs=1, seed=spec.seed)
     eval_env = make_vec_env(spec.env_id, n_envs=1, seed=spec.seed + EVAL_SEED_OFFSET)
+    if spec.algo != "sac" and is_goal_space(env.observation_space):
+        # PSMPC flattens a GoalEnv itself and scores plans with its compute_reward, so it takes the env, not a VecEnv
+        # (the model's seed seeds it); the planner and the actor are evaluated on the same flat observations.
+        env.close()
+        eval_env.close()
+        env = Monitor(gym.make(spec.env_id))
+        eval_env = make_vec_env(spec.env_id, n_envs=1, seed=spec.seed + EVAL_SEED_OFFSET, wrapper_class=FlattenObservation)
     rows: list[EvalRow] = []
     callback = TimedEvalCallback(spec, eval_env, rows)
     model = _make_model(spec, env)

@@ -111,3 +111,13 @@ def test_a_goal_env_without_an_id_is_taken_by_load_and_set_env(tiny_kwargs, tmp_
     np.testing.assert_allclose(action, expected, atol=1e-6)
     reloaded.learn(20, reset_num_timesteps=False)
     assert reloaded.num_timesteps == 80
+
+
+def test_the_harness_runs_a_goal_env_by_id(tiny_kwargs) -> None:
+    # The harness made every env a VecEnv, which PSMPC refuses for a GoalEnv (it flattens the env itself), and SAC's
+    # MlpPolicy cannot take Dict observations: FetchReachDense-v4 failed for both.
+    from sb3_psmpc.compare import RunSpec, run_one
+
+    for algo, overrides in (("psmpc", {**tiny_kwargs, "learning_starts": 30}), ("sac", {"learning_starts": 30})):
+        rows = run_one(RunSpec(algo, "FetchReachDense-v4", 0, 60, 60, 1, overrides))
+        assert [(r.algo, r.timesteps) for r in rows] == [(algo, 60)] and np.isfinite(rows[0].eval_mean)
