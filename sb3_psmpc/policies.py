@@ -24,7 +24,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
 
-from sb3_psmpc.dynamics import ProbabilisticEnsemble
+from sb3_psmpc.dynamics import MAX_FOLDED_INPUT_OFFSET, ProbabilisticEnsemble
 from sb3_psmpc.planning import PROPAGATIONS, Planner, TrajectoryEvaluator, make_optimizer, make_terminal_cost
 from sb3_psmpc.rewards import ACTOR_FEATURES_NUMPY, resolve_actor_features
 
@@ -768,22 +768,28 @@ class ActorPolicy(BasePolicy):
         return super()._apply(fn, recurse)
 
     def _numpy_weights(self) -> list[np.ndarray]:
-        """The deterministic MLP as NumPy arrays, with the observation normaliser folded into the first layer and
-        the action rescaling into the output (both exact up to float rounding); rebuilt when a weight changes."""
-        tensors = getattr(self, "_numpy_tensors", None)
-        versions: tuple[tuple[int, int], ...] | None = getattr(self, "_numpy_cache_versions", None)
-        # Keyed on each tensor's version counter (bumped by optimizer steps, copy_, load_state_dict) and storage
-        # (swapped by ``.data =`` assignment, vector_to_parameters). In-place edits through ``.data`` bump no
-        # counter and are not seen: edit weights under th.no_grad() instead.
-        if tensors is None or versions != tuple((t._version, t.data_ptr()) for t in tensors):
+        """The deterministic MLP as NumPy arrays, with the observation normaliser folded into the first layer (where
+        that is exact to float32 rounding, see :data:`~sb3_psmpc.dynamics.MAX_FOLDED_INPUT_OFFSET`; otherwise it is
+        applied first, :attr:`_numpy_standardise`) and the action rescaling into the output; rebuilt when a weight
+        changes."""
+        # Keyed on the tensors the module holds now (a load_state_dict(assign=True) or a new submodule replaces
+        # them), each one's version counter (bumped by optimizer steps, copy_, load_state_dict) and storage (swapped
+        # by ``.data =`` assignment, vector_to_parameters). In-place edits through ``.data`` bump no counter and are
+        # not seen: edit weights under th.no_grad() instead.
+        key = tuple((id(t), t._version, t.data_ptr()) for t in (*self.parameters(), *self.buffers()))
+        if getattr(self, "_numpy_tensors", None) is None or getattr(self, "_numpy_cache_versions", None) != key:
             linears = [m for m in self.body if isinstance(m, th.nn.Linear)] + [self.head]
             weights = []
             for linear in linears:
                 weights += [linear.weight.detach().double().numpy().T.copy(), linear.bias.detach().double().numpy().copy()]
-            # ((x - m) / s) W + b = x (W / s^T) + (b - (m / s) W)
             obs_mean, obs_std = self.obs_mean.double().numpy(), self.obs_std.double().numpy()
-            weights[1] = weights[1] - (obs_mean / obs_std) @ weights[0]
-            weights[0] = weights[0] / obs_std[:, None]
+            if np.abs(obs_mean / obs_std).max(initial=0.0) <= MAX_FOLDED_INPUT_OFFSET:
+                # ((x - m) / s) W + b = x (W / s^T) + (b - (m / s) W)
+                weights[1] = weights[1] - (obs_mean / obs_std) @ weights[0]
+                weights[0] = weights[0] / obs_std[:, None]
+                self._numpy_standardise: tuple[np.ndarray, np.ndarray] | None = None
+            else:  # the fold's two terms would cancel in float32 (an input far from its mean in units of its spread)
+                self._numpy_standardise = (obs_mean.astype(np.float32), (1.0 / obs_std).astype(np.float32))
             # Only the mean half of the head is needed for deterministic actions.
             weights[-2], weights[-1] = weights[-2][:, : self.action_dim].copy(), weights[-1][: self.action_dim].copy()
             low, high = self.action_low.double().numpy(), self.action_high.double().numpy()
@@ -792,8 +798,8 @@ class ActorPolicy(BasePolicy):
                 half_range.astype(np.float32),
                 (low + half_range).astype(np.float32),
             ]
-            self._numpy_tensors = [*self.parameters(), *self.buffers()]
-            self._numpy_cache_versions = tuple((t._version, t.data_ptr()) for t in self._numpy_tensors)
+            self._numpy_tensors = [*self.parameters(), *self.buffers()]  # kept alive: their ids stay theirs
+            self._numpy_cache_versions = key
         return self._numpy_cache
 
     def _numpy_action(self, observation: np.ndarray) -> np.ndarray:
@@ -802,8 +808,11 @@ class ActorPolicy(BasePolicy):
         if self._features_numpy is not None:
             hidden = np.concatenate([hidden, self._features_numpy(hidden).astype(np.float32)], axis=-1)
         elif self._features_fn is not None:
-            with th.no_grad():
-                hidden = self._inputs(th.from_numpy(hidden)).numpy()
+            with th.no_grad():  # torch takes no negative strides (obs[::-1])
+                hidden = self._inputs(th.from_numpy(np.ascontiguousarray(hidden))).numpy()
+        if self._numpy_standardise is not None:
+            mean, inv_std = self._numpy_standardise
+            hidden = (hidden - mean) * inv_std
         for layer in range(0, len(weights) - 2, 2):
             hidden = hidden @ weights[layer] + weights[layer + 1]
             if self.activation == "relu":

@@ -1095,7 +1095,9 @@ class PSMPC(BaseAlgorithm):
 
     def _states_to_label(self, rng: np.random.Generator) -> np.ndarray:
         n_states = self.label_states_per_iter
-        if not self.replay_buffer.actor_states:  # label_from="buffer", or no actor episode yet
+        # label_from="buffer", or no actor episode yet; a buffer saved by a label_from="actor" run and loaded with
+        # label_from="buffer" holds that run's pending actor states, which are not this run's to label.
+        if self.label_from == "buffer" or not self.replay_buffer.actor_states:
             return self.replay_buffer.sample_states(n_states, rng)
         visited = np.concatenate(self.replay_buffer.actor_states)  # emptied by train_actor once labelled
         if len(visited) >= n_states:

@@ -756,3 +756,56 @@ def test_the_benchmarks_refit_again_starts_each_refit_from_the_actor_before_the_
     assert n_states == sum(len(c.states) for c in chunks_before) + len(final_labels.states)
     assert model._actor_fits == fits_before + 1
     sys.modules.pop("distill", None)
+
+
+@pytest.mark.parametrize("offset, scale", [(3e6, 1.0), (1.0, 1e-5)], ids=["far-from-0", "nearly-constant"])
+def test_actor_numpy_predict_matches_torch_for_an_input_far_from_its_mean(offset: float, scale: float) -> None:
+    # The NumPy path folded the normaliser into layer 0, whose two terms cancel in float32 when |mean / std| is
+    # large: 0.17 off torch (over an action range of 4) at 3e6, 7e-3 for a nearly constant dim.
+    th.manual_seed(0)
+    actor = ActorPolicy(
+        spaces.Box(-np.inf, np.inf, (3,), np.float32), spaces.Box(-2.0, 2.0, (2,), np.float32), net_arch=[32, 32]
+    )
+    z = np.random.default_rng(0).standard_normal((500, 3))
+    states = (offset + scale * z).astype(np.float32)
+    actor.fit(states, np.tanh(z[:, :2]).astype(np.float32), epochs=20, batch_size=64)
+    fast, _ = actor.predict(states, deterministic=True)
+    with th.no_grad():
+        reference = actor(th.as_tensor(states), deterministic=True).numpy()
+    assert np.abs(fast - reference).max() < 1e-5
+
+
+def test_actor_numpy_predict_follows_replaced_weights_and_takes_reversed_observations() -> None:
+    box = spaces.Box(-5.0, 5.0, (3,), np.float32)
+    action_box = spaces.Box(np.array([0.0, -3.0], np.float32), np.array([1.0, 5.0], np.float32))
+    th.manual_seed(0)
+    states = np.random.default_rng(0).uniform(-2, 2, (50, 3)).astype(np.float32)
+    actor = ActorPolicy(box, action_box, net_arch=[16])
+    actor.predict(states, deterministic=True)  # the NumPy weights are cached
+    # load_state_dict(assign=True) replaces the tensors: the cache, keyed on the old ones, kept their actions.
+    actor.load_state_dict(ActorPolicy(box, action_box, net_arch=[16]).state_dict(), assign=True)
+    with th.no_grad():
+        reference = actor(th.as_tensor(states)).numpy()
+    assert np.abs(actor.predict(states, deterministic=True)[0] - reference).max() < 1e-5
+    # A torch feature function on a reversed (negative-stride) view failed in th.from_numpy.
+    featured = ActorPolicy(box, action_box, net_arch=[16], obs_features=lambda obs: (obs[:, 1:2] - obs[:, :1]).abs())
+    featured.fit(states, np.tile([[0.5, 1.0]], (50, 1)).astype(np.float32), epochs=1)
+    reversed_actions = featured.predict(states[::-1], deterministic=True)[0]
+    assert np.allclose(reversed_actions, featured.predict(states[::-1].copy(), deterministic=True)[0])
+
+
+def test_label_from_buffer_does_not_label_the_pending_actor_states_of_a_loaded_buffer(tmp_path) -> None:
+    # A buffer saved by a label_from="actor" run mid-iteration holds its pending actor states; a model loaded with
+    # label_from="buffer" labelled those alone (the choice went by whether there were any).
+    kwargs = dict(distill=True, relabel="executed+member", label_states_per_iter=6, actor_epochs=2)
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, label_from="actor", **kwargs, **{**TINY, "learning_starts": 50})
+    model.learn(300)  # fit at 50, MPC to 200, an actor episode under way
+    pending = {tuple(state.round(6)) for chunk in model.replay_buffer.actor_states for state in chunk}
+    assert len(pending) > 50
+    model.save(tmp_path / "m.zip")
+    model.save_replay_buffer(tmp_path / "b.pkl")
+    loaded = PSMPC.load(tmp_path / "m.zip", env="Pendulum-v1", label_from="buffer")
+    loaded.load_replay_buffer(tmp_path / "b.pkl")
+    states = loaded._states_to_label(np.random.default_rng(0))
+    assert np.array_equal(states, loaded.replay_buffer.sample_states(6, np.random.default_rng(0)))  # drawn from D'
+    assert sum(tuple(state.round(6)) in pending for state in states) < 6
