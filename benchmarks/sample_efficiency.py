@@ -28,9 +28,14 @@ TARGETS = {
 
 def check_settings(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
     """Write the sweep's settings into ``--out`` (``settings.json``), or refuse to go on with others than its runs'."""
-    settings = {"overrides": args.overrides, "n_eval_episodes": args.n_eval_episodes, "eval_points": args.eval_points}
+    settings = {
+        "overrides": args.overrides,
+        "n_eval_episodes": args.n_eval_episodes,
+        "eval_points": args.eval_points,
+        "budget": args.budget,  # None: each env's own
+    }
     path = os.path.join(args.out, "settings.json")
-    if os.path.exists(path):
+    if os.path.exists(path) and read_earlier_results(args.out):  # a sweep that finished no run holds none to mix
         with open(path) as file:
             earlier = json.load(file)
         differ = {key: (earlier.get(key), value) for key, value in settings.items() if earlier.get(key) != value}

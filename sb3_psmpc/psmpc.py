@@ -229,11 +229,10 @@ class PSMPC(BaseAlgorithm):
     replay_buffer: TransitionBuffer
     _actor_episodes_left: np.ndarray  # per env, set by _fit_schedule_to
     _planned_in_episode: np.ndarray
-    #: Settings the policy is built from: set on a built model, the live planner would go on without them while
-    #: save wrote them, so the loaded model planned otherwise (or, for ensemble_size, failed to load).
-    _BUILT_INTO_POLICY: ClassVar[frozenset[str]] = frozenset(
+    #: Settings the planner is built from: set on a built model, the live planner would go on without them while
+    #: save wrote them, so the loaded model planned otherwise. ``load(path, name=...)`` sets them.
+    _BUILT_INTO_PLANNER: ClassVar[frozenset[str]] = frozenset(
         {
-            "ensemble_size",
             "horizon",
             "population_size",
             "num_elites",
@@ -244,18 +243,25 @@ class PSMPC(BaseAlgorithm):
             "planning_dtype",
             "terminal_cost",
             "plan_with_actor",
-            "distill",
             "buffer_size",
-            "policy_kwargs",
+            "reward_fn",
+            "termination_fn",
         }
     )
+    #: Settings the networks' shapes follow: the saved weights fit only the values they were trained with.
+    _BUILT_INTO_WEIGHTS: ClassVar[frozenset[str]] = frozenset({"ensemble_size", "distill", "policy_kwargs", "learn_reward"})
+    _BUILT_IN: ClassVar[frozenset[str]] = _BUILT_INTO_PLANNER | _BUILT_INTO_WEIGHTS
 
     def __setattr__(self, name: str, value: Any) -> None:
-        if name in self._BUILT_INTO_POLICY and "policy" in self.__dict__:
+        if name in self._BUILT_IN and "policy" in self.__dict__:
+            how = (
+                f"Pass it to the constructor, or to {type(self).__name__}.load(path, {name}=...)"
+                if name in self._BUILT_INTO_PLANNER
+                else "The weights are shaped by it: make a new model with it"
+            )
             raise AttributeError(
                 f"{name} is built into this model's planner and networks when it is made: setting it now would not "
-                f"change how it plans, only what save() writes. Pass it to the constructor, or to "
-                f"{type(self).__name__}.load(path, {name}=...)"
+                f"change how it plans, only what save() writes. {how}"
             )
         super().__setattr__(name, value)
 
@@ -552,8 +558,8 @@ class PSMPC(BaseAlgorithm):
         self.set_random_seed(self.seed)
         reward_fn, termination_fn, learn_reward = self._resolve_rewards()
         # Saved resolved: on load the registry may differ, and a head with or without the reward output must
-        # match the saved weights.
-        self.learn_reward = learn_reward
+        # match the saved weights. (Through __dict__: a second _setup_model of a built model may set it too.)
+        self.__dict__["learn_reward"] = learn_reward
         if self.reward_fn is not None:
             self._check_reward_fn(resolve_reward_fn(self.reward_fn), "reward_fn")
         if self.termination_fn is not None:
@@ -1349,6 +1355,7 @@ class PSMPC(BaseAlgorithm):
         if env is not None:
             model._note_obs_normalization()  # the env given, not the saved flag of the env it was trained with
             model._check_reward_at_fit = True
+            model._warn_if_env_settings_differ(env)
         if goal_env is not None and model._goal_reward_fn is not None:
             model._goal_reward_fn.use_env(goal_env)  # the env at hand, not one made again from the saved spec
         return model
@@ -1375,6 +1382,32 @@ class PSMPC(BaseAlgorithm):
         super().set_env(env, force_reset)
         self._note_obs_normalization()
         self._check_reward_at_fit = True
+        self._warn_if_env_settings_differ(env)
+
+    def _warn_if_env_settings_differ(self, env: GymEnv) -> None:
+        """Warn when this model plans with a reward or termination looked up by id and ``env`` was made with settings
+        they do not assume (the model's choice is kept: a learned-reward head would not fit the weights)."""
+        spec = self._known_reward_spec()
+        changed = changed_reward_kwargs(_env_spec(env))
+        if spec is None or not changed:
+            return
+        used = [
+            what
+            for what, own, looked_up in (
+                ("reward", self.reward_fn is not None or bool(self.policy.learn_reward), spec.reward_fn),
+                ("termination", self.termination_fn is not None, spec.termination_fn),
+            )
+            if not own and looked_up is not None
+        ]
+        if used:
+            settings = ", ".join(f"{name}={value!r}" for name, value in changed.items())
+            warnings.warn(
+                f"This model plans with the {' and '.join(used)} known for {self.env_id!r} at its registered settings, "
+                f"but the env given was made with {settings}: it plans for the registered settings. Pass "
+                "custom_objects={'reward_fn': ..., 'termination_fn': ...} to load for these settings, or train a "
+                "model on this env",
+                stacklevel=3,
+            )
 
     def _note_obs_normalization(self) -> None:
         # Saved with the model: after a load without an env, predict can tell that its input would be normalised

@@ -372,10 +372,11 @@ def changed_reward_kwargs(env_spec: Any) -> dict[str, Any]:
         parameters = {}  # type: ignore[assignment]
     defaults = {name: p.default for name, p in parameters.items() if p.default is not inspect.Parameter.empty}
     assumed = {**defaults, **registered.kwargs}
+    # A setting without a known default (a factory's **kwargs) is left to the first fit's check of the rewards.
     return {
         name: made_with[name]
         for name in spec.env_kwargs
-        if name in made_with and (name not in assumed or not _same_setting(made_with[name], assumed[name]))
+        if name in made_with and name in assumed and not _same_setting(made_with[name], assumed[name])
     }
 
 
@@ -384,7 +385,8 @@ def _same_setting(a: Any, b: Any) -> bool:
         a_array, b_array = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
     except (TypeError, ValueError):
         return bool(a == b)
-    return a_array.shape == b_array.shape and bool(np.all(a_array == b_array))
+    # np.float32(1e-3) is the default 1e-3; inf bounds of a healthy range compare equal to themselves.
+    return a_array.shape == b_array.shape and bool(np.allclose(a_array, b_array, rtol=1e-6, atol=0.0, equal_nan=True))
 
 
 # ---------------------------------------------------------------- GoalEnv (gymnasium-robotics)

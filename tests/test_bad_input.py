@@ -443,10 +443,13 @@ def test_a_setting_built_into_the_planner_cannot_be_changed_on_a_built_model(tin
     # model.horizon = 15 left the live planner at 5 but was saved: the loaded model planned with 15 (and a changed
     # ensemble_size made the file unloadable).
     model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, **tiny_kwargs)
-    for name, value in (("horizon", 15), ("ensemble_size", 3), ("num_particles", 4)):
+    for name, value in (("horizon", 15), ("num_particles", 4), ("reward_fn", lambda o, a, n: -(n**2).sum(-1))):
         with pytest.raises(
             AttributeError, match=f"{name} is built into this model's planner.*load\\(path, {name}=\\.\\.\\.\\)"
         ):
+            setattr(model, name, value)
+    for name, value in (("ensemble_size", 3), ("learn_reward", True), ("distill", True)):  # the weights' shapes
+        with pytest.raises(AttributeError, match=f"{name} is built into.*make a new model with it"):
             setattr(model, name, value)
     model.learning_starts = 10  # read live by learn: still settable
     model.save(tmp_path / "model.zip")

@@ -338,6 +338,15 @@ def test_a_sweep_with_other_settings_does_not_take_the_folders_runs_for_its_own(
     assert "holds runs made with other settings (overrides: {} there, {'optimizer': 'icem'} here)" in capsys.readouterr().err
     sample_efficiency.main(argv)  # the same settings resume (nothing left to run)
     assert ran == [{}]
+    with pytest.raises(SystemExit):  # another budget: the folder's 2,000-step run is not this sweep's
+        sample_efficiency.main([*argv, "--budget", "500"])
+    assert "budget: None there, 500 here" in capsys.readouterr().err
+    # A sweep whose runs all failed leaves settings.json but no run: the corrected command may use the folder.
+    failed = tmp_path / "failed"
+    failed.mkdir()
+    (failed / "settings.json").write_text('{"overrides": {"horizn": 5}}')
+    sample_efficiency.main([*argv[:-1], str(failed), "--overrides", '{"horizon": 5}'])
+    assert ran[-1] == {"horizon": 5}
 
 
 @pytest.mark.parametrize(

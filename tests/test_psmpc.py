@@ -683,6 +683,23 @@ def test_an_env_made_with_another_control_weight_is_not_planned_with_the_ids_rew
     assert not model.policy.learn_reward and model.policy.planner.evaluator.termination_fn is not None
 
 
+def test_a_model_given_an_env_made_with_other_reward_settings_by_load_or_set_env_says_so(tiny_kwargs, tmp_path) -> None:
+    # The model keeps the reward it was trained with (a learned-reward head would not fit its weights), but
+    # load(env=...) and set_env took an env with another goal velocity or control weight without a word.
+    model = PSMPC("MlpPolicy", "MountainCarContinuous-v0", seed=0, **tiny_kwargs)
+    model.save(tmp_path / "car.zip")
+    other = gym.make("MountainCarContinuous-v0", goal_velocity=0.05)
+    with pytest.warns(UserWarning, match=r"reward and termination known for 'MountainCarContinuous-v0'.*goal_velocity=0\.05"):
+        PSMPC.load(tmp_path / "car.zip", env=other)
+    with pytest.warns(UserWarning, match="made with goal_velocity=0.05"):
+        model.set_env(gym.make("MountainCarContinuous-v0", goal_velocity=0.05))
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        model.set_env(gym.make("MountainCarContinuous-v0", goal_velocity=np.float32(0.0)))  # the default
+
+
 def test_a_termination_that_disagrees_with_the_envs_warns_at_the_first_fit(tiny_kwargs) -> None:
     class NeverTerminates(gym.Wrapper):
         def step(self, action):  # type: ignore[no-untyped-def]
