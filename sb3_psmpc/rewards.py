@@ -364,7 +364,10 @@ def changed_reward_kwargs(env_spec: Any) -> dict[str, Any]:
     import gymnasium as gym
     from gymnasium.envs.registration import load_env_creator
 
-    registered = gym.spec(env_id)  # type: ignore[arg-type]
+    try:
+        registered = gym.spec(env_id)  # type: ignore[arg-type]
+    except gym.error.Error:  # registered in SubprocVecEnv workers only: the first fit's check of the rewards is left
+        return {}
     creator = load_env_creator(registered.entry_point) if isinstance(registered.entry_point, str) else registered.entry_point
     try:
         parameters = inspect.signature(creator).parameters  # type: ignore[arg-type]

@@ -212,3 +212,13 @@ def test_known_rewards_keep_extra_leading_dims(env_id: str) -> None:
         batched = fn(obs, action, next_obs)
         flat = fn(obs.reshape(10, -1), action.reshape(10, -1), next_obs.reshape(10, -1))
         assert batched.shape == (2, 5) and th.equal(batched.reshape(10), flat)
+
+
+def test_changed_reward_kwargs_of_an_id_registered_elsewhere_leaves_the_check_to_the_first_fit(monkeypatch) -> None:
+    # An id registered in SubprocVecEnv workers only: gym.spec raised NameNotFound in the constructor.
+    from types import SimpleNamespace
+
+    from sb3_psmpc.rewards import RewardSpec, pendulum_reward
+
+    monkeypatch.setitem(REWARD_SPECS, "OnlyInWorkers-v0", RewardSpec(pendulum_reward, env_kwargs=("weight",)))
+    assert changed_reward_kwargs(SimpleNamespace(id="OnlyInWorkers-v0", kwargs={"weight": 2.0})) == {}
