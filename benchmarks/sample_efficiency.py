@@ -15,7 +15,7 @@ import json
 import os
 import sys
 
-from sb3_psmpc.compare import RunSpec, plot, read_earlier_results, run_many, summarize, write_csv
+from sb3_psmpc.compare import EvalRow, RunSpec, plot, read_earlier_results, run_many, summarize, write_csv
 
 # env id: (budget in env steps, PSMPC target mean return over seeds, each seed meeting it)
 TARGETS = {
@@ -26,7 +26,7 @@ TARGETS = {
 }
 
 
-def check_settings(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+def check_settings(parser: argparse.ArgumentParser, args: argparse.Namespace, previous: list[EvalRow]) -> None:
     """Write the sweep's settings into ``--out`` (``settings.json``), or refuse to go on with others than its runs'."""
     settings = {
         "overrides": args.overrides,
@@ -35,14 +35,14 @@ def check_settings(parser: argparse.ArgumentParser, args: argparse.Namespace) ->
         "budget": args.budget,  # None: each env's own
     }
     path = os.path.join(args.out, "settings.json")
-    if os.path.exists(path) and read_earlier_results(args.out):  # a sweep that finished no run holds none to mix
+    if os.path.exists(path) and previous:  # a sweep that finished no run holds none to mix
         with open(path) as file:
             earlier = json.load(file)
         differ = {key: (earlier.get(key), value) for key, value in settings.items() if earlier.get(key) != value}
         if differ:
             changes = ", ".join(f"{key}: {old!r} there, {new!r} here" for key, (old, new) in differ.items())
             parser.error(f"{args.out} holds runs made with other settings ({changes}): pass another --out")
-    elif read_earlier_results(args.out):
+    elif previous:
         print(f"{args.out} holds runs from before settings.json was written: resuming them with these settings")
     os.makedirs(args.out, exist_ok=True)
     with open(path, "w") as file:
@@ -90,9 +90,9 @@ def main(argv: list[str] | None = None) -> None:
     csv_path = os.path.join(args.out, "results.csv")
     # Rows of an earlier (cut-short) sweep into the same folder are kept; finished runs are not repeated, so the
     # folder's runs must have been made with these settings (a finished CEM run would stand for an iCEM one).
-    if not args.summarize_only:
-        check_settings(parser, args)
     previous = read_earlier_results(args.out)
+    if not args.summarize_only:
+        check_settings(parser, args, previous)
 
     def budget_of(env_id: str) -> int | None:
         return args.budget if args.budget is not None else TARGETS.get(env_id, (None, None))[0]

@@ -270,14 +270,14 @@ def run_one(spec: RunSpec) -> list[EvalRow]:
         th.set_num_threads(int(os.environ["SB3_PSMPC_THREADS"]))
     _register_robotics(spec.env_id)
     env: Any = make_vec_env(spec.env_id, n_envs=1, seed=spec.seed)
-    eval_env = make_vec_env(spec.env_id, n_envs=1, seed=spec.seed + EVAL_SEED_OFFSET)
-    if spec.algo != "sac" and is_goal_space(env.observation_space):
+    flatten_goal = spec.algo != "sac" and is_goal_space(env.observation_space)
+    if flatten_goal:
         # PSMPC flattens a GoalEnv itself and scores plans with its compute_reward, so it takes the env, not a VecEnv
         # (the model's seed seeds it); the planner and the actor are evaluated on the same flat observations.
         env.close()
-        eval_env.close()
         env = Monitor(gym.make(spec.env_id))
-        eval_env = make_vec_env(spec.env_id, n_envs=1, seed=spec.seed + EVAL_SEED_OFFSET, wrapper_class=FlattenObservation)
+    eval_wrapper = FlattenObservation if flatten_goal else None
+    eval_env = make_vec_env(spec.env_id, n_envs=1, seed=spec.seed + EVAL_SEED_OFFSET, wrapper_class=eval_wrapper)
     rows: list[EvalRow] = []
     callback = TimedEvalCallback(spec, eval_env, rows)
     model = _make_model(spec, env)

@@ -288,11 +288,12 @@ class ProbabilisticEnsemble(nn.Module):
             b0 = self.biases[0][member_index]
             # The fold's two terms grow with |m / s| and cancel: in fp32 their rounding is ~6e-8 |m / s| in
             # standardised units, so an input whose mean is far off in units of its tiny spread is standardised first.
-            offset = float((self.input_mean / self.input_std).abs().max()) if self.in_dim else 0.0
+            input_offset = self.input_mean / self.input_std
+            offset = float(input_offset.abs().max()) if self.in_dim else 0.0
             fold_inputs = dtype == th.float32 and offset <= MAX_FOLDED_INPUT_OFFSET
             fold_head = dtype == th.float32
             if fold_inputs:  # b0 first: it needs the unfolded w0
-                b0 = b0 - th.matmul((self.input_mean / self.input_std).unsqueeze(0), w0)
+                b0 = b0 - th.matmul(input_offset.unsqueeze(0), w0)
                 w0 = w0 * (1.0 / self.input_std).reshape(1, -1, 1)
             weights = [w0] + [w[member_index] for w in list(self.weights)[1:]]
             biases = [b0] + [b[member_index] for b in list(self.biases)[1:]]

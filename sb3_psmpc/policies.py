@@ -783,9 +783,10 @@ class ActorPolicy(BasePolicy):
             for linear in linears:
                 weights += [linear.weight.detach().double().numpy().T.copy(), linear.bias.detach().double().numpy().copy()]
             obs_mean, obs_std = self.obs_mean.double().numpy(), self.obs_std.double().numpy()
-            if np.abs(obs_mean / obs_std).max(initial=0.0) <= MAX_FOLDED_INPUT_OFFSET:
+            input_offset = obs_mean / obs_std
+            if np.abs(input_offset).max(initial=0.0) <= MAX_FOLDED_INPUT_OFFSET:
                 # ((x - m) / s) W + b = x (W / s^T) + (b - (m / s) W)
-                weights[1] = weights[1] - (obs_mean / obs_std) @ weights[0]
+                weights[1] = weights[1] - input_offset @ weights[0]
                 weights[0] = weights[0] / obs_std[:, None]
                 self._numpy_standardise: tuple[np.ndarray, np.ndarray] | None = None
             else:  # the fold's two terms would cancel in float32 (an input far from its mean in units of its spread)

@@ -90,6 +90,11 @@ def _env_id(env: GymEnv | str | None) -> str | None:
     return env if isinstance(env, str) else getattr(_env_spec(env), "id", None)
 
 
+def _settings_text(settings: dict[str, Any]) -> str:
+    """``name=value, ...``, as the env was made with them, for warnings."""
+    return ", ".join(f"{name}={value!r}" for name, value in settings.items())
+
+
 def _make_env(env_id: str) -> gym.Env:
     """``gym.make``, registering our own ``sb3_psmpc/`` envs first, so that their ids work like gymnasium's."""
     if env_id.startswith("sb3_psmpc/"):
@@ -438,8 +443,8 @@ class PSMPC(BaseAlgorithm):
         user_termination_fn = resolve_termination_fn(self.termination_fn)
         termination_fn = user_termination_fn if user_termination_fn is not None else (spec.termination_fn if spec else None)
         learn_reward = self.learn_reward if self.learn_reward is not None else reward_fn is None
+        changed = getattr(self, "_changed_reward_kwargs", None)
         if not learn_reward and reward_fn is None:
-            changed = getattr(self, "_changed_reward_kwargs", None)
             none_known = (
                 f"the one known for this env id assumes other settings than the env was made with ({changed})"
                 if changed
@@ -451,7 +456,6 @@ class PSMPC(BaseAlgorithm):
                 "reward_fn was given. Call sb3_psmpc.register_reward(...) first, or pass reward_fn= "
                 "(to PSMPC.load: custom_objects={'reward_fn': fn})."
             )
-        changed = getattr(self, "_changed_reward_kwargs", None)
         known = get_reward_spec(self.env_id) if changed else None
         if changed and known is not None:
             consequences = []
@@ -460,10 +464,10 @@ class PSMPC(BaseAlgorithm):
             if user_termination_fn is None and known.termination_fn is not None:
                 consequences.append("the planner assumes no predicted state is terminal (no termination_fn= given)")
             if consequences:
-                settings = ", ".join(f"{name}={value!r}" for name, value in changed.items())
                 warnings.warn(
-                    f"The env {self.env_id!r} was made with {settings}, but the reward and termination PSMPC knows for "
-                    f"this id assume its registered settings, so they are not used: {'; '.join(consequences)}. Pass "
+                    f"The env {self.env_id!r} was made with {_settings_text(changed)}, but the reward and termination "
+                    f"PSMPC knows for this id assume its registered settings, so they are not used: "
+                    f"{'; '.join(consequences)}. Pass "
                     "functions for these settings (the defaults in sb3_psmpc.rewards are a start).",
                     stacklevel=3,
                 )
@@ -1400,10 +1404,9 @@ class PSMPC(BaseAlgorithm):
             if not own and looked_up is not None
         ]
         if used:
-            settings = ", ".join(f"{name}={value!r}" for name, value in changed.items())
             warnings.warn(
                 f"This model plans with the {' and '.join(used)} known for {self.env_id!r} at its registered settings, "
-                f"but the env given was made with {settings}: it plans for the registered settings. Pass "
+                f"but the env given was made with {_settings_text(changed)}: it plans for the registered settings. Pass "
                 "custom_objects={'reward_fn': ..., 'termination_fn': ...} to load for these settings, or train a "
                 "model on this env",
                 stacklevel=3,

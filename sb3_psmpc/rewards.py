@@ -184,7 +184,6 @@ def swimmer_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th
 
 _LOCOMOTION_NOTE = "approximate: mean of observed start/end x velocity for the env's finite difference over the frame"
 
-_CONTROL = ("ctrl_cost_weight",)
 _LOCOMOTION = ("forward_reward_weight", "ctrl_cost_weight", "exclude_current_positions_from_observation")
 _HEALTH = ("healthy_reward", "terminate_when_unhealthy", "healthy_z_range", "healthy_angle_range")
 
