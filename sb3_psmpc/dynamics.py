@@ -65,7 +65,7 @@ class FitReport:
     best_epoch_per_member: list[int] = field(default_factory=list)
 
 
-def _moderate(ratio: th.Tensor, shift: th.Tensor) -> th.Tensor:
+def moderate_change(ratio: th.Tensor, shift: th.Tensor) -> th.Tensor:
     """Where a normaliser's scale changed by less than :data:`MAX_REEXPRESSED_RATIO` either way and its mean by
     less than :data:`MAX_REEXPRESSED_SHIFT` of its old (input) or new (target) scale."""
     scale_kept = (ratio < MAX_REEXPRESSED_RATIO) & (ratio > 1.0 / MAX_REEXPRESSED_RATIO)
@@ -461,14 +461,14 @@ class ProbabilisticEnsemble(nn.Module):
             first_weights, first_biases = self.weights[0], self.biases[0]
             input_ratio = self.input_std / input_std
             input_shift = (self.input_mean - input_mean) / input_std
-            kept = _moderate(input_ratio, input_shift)
+            kept = moderate_change(input_ratio, input_shift)
             first_biases.add_(th.matmul(th.where(kept, input_shift, 0.0).unsqueeze(0), first_weights))
             first_weights.mul_(th.where(kept, input_ratio, 1.0).reshape(1, -1, 1))
             k = self.out_dim
             head_weights, head_biases = self.weights[-1], self.biases[-1]
             ratio = target_std / self.target_std
             head_shift = (target_mean - self.target_mean) / self.target_std
-            kept = _moderate(ratio, head_shift)
+            kept = moderate_change(ratio, head_shift)
             ratio = th.where(kept, ratio, 1.0)
             head_biases[..., :k] = head_biases[..., :k] * ratio + th.where(kept, head_shift, 0.0)
             head_weights[..., :k] *= ratio

@@ -24,7 +24,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
 
-from sb3_psmpc.dynamics import MAX_FOLDED_INPUT_OFFSET, ProbabilisticEnsemble
+from sb3_psmpc.dynamics import MAX_FOLDED_INPUT_OFFSET, ProbabilisticEnsemble, moderate_change
 from sb3_psmpc.planning import PROPAGATIONS, Planner, TrajectoryEvaluator, make_optimizer, make_terminal_cost
 from sb3_psmpc.rewards import ACTOR_FEATURES_NUMPY, resolve_actor_features
 
@@ -828,6 +828,30 @@ class ActorPolicy(BasePolicy):
         action = unit * half_range + middle
         return action[0] if observation.shape == self.observation_space.shape else action
 
+    def _refit_normaliser(self, new_mean: th.Tensor, new_std: th.Tensor) -> None:
+        """Fit the input normaliser on a fit's inputs, re-expressing layer 0 so that the actor computes what it did.
+
+        Algorithm 2 refits the actor on a D' that grows every iteration, so the normaliser moves; left alone, the
+        first layer would read every input on the new scale and the warm-started actor would begin each refit from
+        another (worse) function. With ``z = (x - m) / s``: ``z_old = z_new (s_new / s_old) + (m_new - m_old) /
+        s_old``, folded into layer 0 exactly, for the dims whose scale changed by less than 10x and whose mean moved
+        by less than 3 of its old scales (as the dynamics model's refit does, and for its reason: larger changes give
+        weights that saturate the hidden units). A first fit (the normaliser still the identity it starts as) has
+        only random weights, with no function to keep.
+        """
+        with th.no_grad():
+            first_fit = bool((self.obs_mean == 0).all() and (self.obs_std == 1).all())
+            if not first_fit:
+                first_layer = self.body[0] if len(self.body) else self.head
+                assert isinstance(first_layer, th.nn.Linear)
+                ratio = new_std / self.obs_std
+                shift = (new_mean - self.obs_mean) / self.obs_std
+                kept = moderate_change(ratio, shift)
+                first_layer.bias.add_(first_layer.weight @ th.where(kept, shift, 0.0))
+                first_layer.weight.mul_(th.where(kept, ratio, 1.0))
+            self.obs_mean.copy_(new_mean)
+            self.obs_std.copy_(new_std)
+
     def fit(self, states: np.ndarray, labels: np.ndarray, epochs: int = 20, batch_size: int = 256) -> float:
         """Maximum likelihood of the planner's actions (Eq. 7): minimise their mean NLL; returns the last epoch's.
 
@@ -841,8 +865,7 @@ class ActorPolicy(BasePolicy):
         with th.no_grad():
             inputs = self._inputs(obs)
         std = inputs.std(dim=0) if len(inputs) > 1 else th.ones_like(inputs[0])
-        self.obs_mean.copy_(inputs.mean(dim=0))
-        self.obs_std.copy_(th.where(std < 1e-6, th.ones_like(std), std))
+        self._refit_normaliser(inputs.mean(dim=0), th.where(std < 1e-6, th.ones_like(std), std))
         self.set_training_mode(True)
         epoch_nll = float("nan")
         for _ in range(epochs):

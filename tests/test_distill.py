@@ -43,6 +43,26 @@ def test_actor_imitates_a_known_controller() -> None:
     assert (sampled >= -2.0).all() and (sampled <= 2.0).all()
 
 
+@pytest.mark.parametrize("net_arch", [[32, 16], []])
+def test_a_warm_refit_starts_from_the_function_the_actor_computed(net_arch: list[int]) -> None:
+    # Algorithm 2 refits the warm actor on a D' whose normaliser moves: the refit must start where the actor was.
+    th.manual_seed(0)
+    rng = np.random.default_rng(0)
+    actor = ActorPolicy(OBS, ACT, net_arch=net_arch)
+    first = rng.normal(0.0, 0.5, size=(400, 3)).astype(np.float32)
+    actor.fit(first, known_controller(first), epochs=5)
+    probe = rng.uniform(-2, 2, size=(200, 3)).astype(np.float32)
+    before = actor.predict(probe, deterministic=True)[0]
+    # Dim 0 moved by 2 of its old scales, dim 1 spread 3x, dim 2 narrowed 2x.
+    second = rng.normal(0.0, 0.5, size=(400, 3)).astype(np.float32) * np.array([1.0, 3.0, 0.5], np.float32)
+    second += np.array([1.0, 0.0, 0.0], np.float32)
+    actor.fit(second, known_controller(second), epochs=0)
+    np.testing.assert_allclose(actor.obs_mean.numpy(), second.mean(axis=0), atol=1e-6)  # the normaliser did move
+    np.testing.assert_allclose(actor.predict(probe, deterministic=True)[0], before, atol=1e-5)  # NumPy path
+    with th.no_grad():
+        np.testing.assert_allclose(actor(th.as_tensor(probe)).numpy(), before, atol=1e-5)  # torch path
+
+
 def test_actor_saves_and_loads_alone(tmp_path) -> None:
     actor = ActorPolicy(OBS, ACT, net_arch=[16])
     states = np.random.default_rng(1).uniform(-2, 2, size=(200, 3)).astype(np.float32)
