@@ -159,6 +159,7 @@ def main(argv: list[str] | None = None) -> None:
                     dict(args.overrides),
                     log_dir=os.path.join(args.out, "models"),
                     progress_csv=os.path.join(args.out, "progress.csv"),
+                    eval_points=args.eval_points,
                 )
             )
     # Runs of an earlier call into the same folder (other envs or seeds) are kept, not overwritten.

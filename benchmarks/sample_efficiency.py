@@ -124,6 +124,7 @@ def main(argv: list[str] | None = None) -> None:
                 dict(args.overrides) if algo != "sac" else {},
                 log_dir=args.log_dir,
                 progress_csv=os.path.join(args.out, "progress.csv"),
+                eval_points=args.eval_points,
             )
             for algo, env_id, seed in keys
             if (algo, env_id, seed) not in finished

@@ -69,6 +69,9 @@ class RunSpec:
         (``<algo>_<env>_<seed>.zip``) go here
     :param progress_csv: each evaluation is appended to this CSV as soon as it is made, so a run that is cut
         short (hours-long HalfCheetah runs) keeps what it measured
+    :param eval_points: evaluations in all, the budget's included: at most ``eval_points - 1`` mid-run ones (the
+        first multiples of ``eval_freq``), for a budget that ``eval_freq = budget // eval_points`` does not divide;
+        ``None``: every multiple of ``eval_freq``
     """
 
     algo: str
@@ -80,6 +83,7 @@ class RunSpec:
     overrides: dict[str, Any] = field(default_factory=dict)
     log_dir: str | None = None
     progress_csv: str | None = None
+    eval_points: int | None = None
 
 
 @dataclass
@@ -191,6 +195,7 @@ class TimedEvalCallback(BaseCallback):
         self.eval_seconds = 0.0
         self.start = 0.0
         self._deferred: int | None = None  # env steps of an evaluation due, waiting for the refit before it
+        self._mid_run_evaluations = 0
 
     def _on_training_start(self) -> None:
         self.start = time.perf_counter()
@@ -233,7 +238,10 @@ class TimedEvalCallback(BaseCallback):
         # eval_freq closer to the budget than half of it is left to that one (300 steps, eval_freq 42: 294 and 300
         # were two evaluations of nearly one model, one more than the points asked for).
         due = self.spec.eval_freq > 0 and self.n_calls % self.spec.eval_freq == 0
+        if self.spec.eval_points is not None and self._mid_run_evaluations >= self.spec.eval_points - 1:
+            due = False  # 10 steps in 4 points: eval_freq 2 would give 2, 4, 6, 8 and 10
         if due and self.spec.budget - self.num_timesteps >= self.spec.eval_freq / 2:
+            self._mid_run_evaluations += 1
             if hasattr(self.model, "_refit_due"):
                 # PSMPC/MPC: an episode that ends here has not been fitted on yet; its refit comes before the next
                 # action, and the evaluation after it.

@@ -293,8 +293,18 @@ def test_the_oracle_planner_simulates_what_the_env_observes_from_the_harness_sta
     assert seeds == [1000, None, None]
 
 
-def test_a_budget_off_the_eval_grid_gets_the_evaluations_asked_for(monkeypatch) -> None:
-    # 300 steps, eval_freq 42 (7 points): 294 and 300 were both evaluated, eight points, two of nearly one model.
+@pytest.mark.parametrize(
+    "budget, eval_freq, eval_points, expected",
+    [
+        # 300 steps, eval_freq 42 (7 points): 294 and 300 were both evaluated, eight points, two of nearly one model.
+        (300, 42, None, [42, 84, 126, 168, 210, 252, 300]),
+        # 10 steps in 4 points (the benchmarks' --eval-points): eval_freq 2 gave five, at 2, 4, 6, 8 and 10.
+        (10, 2, 4, [2, 4, 6, 10]),
+    ],
+)
+def test_a_budget_off_the_eval_grid_gets_the_evaluations_asked_for(
+    monkeypatch, budget: int, eval_freq: int, eval_points: int | None, expected: list[int]
+) -> None:
     from sb3_psmpc import compare
 
     monkeypatch.setattr(compare.TimedEvalCallback, "_evaluate_one", lambda self, *args: None)
@@ -306,8 +316,8 @@ def test_a_budget_off_the_eval_grid_gets_the_evaluations_asked_for(monkeypatch) 
         evaluate(self, timesteps)
 
     monkeypatch.setattr(compare.TimedEvalCallback, "evaluate", recording_evaluate)
-    compare.run_one(RunSpec("sac", "Pendulum-v1", 0, 300, 42, 1, {}))
-    assert seen == [42, 84, 126, 168, 210, 252, 300]
+    compare.run_one(RunSpec("sac", "Pendulum-v1", 0, budget, eval_freq, 1, {}, eval_points=eval_points))
+    assert seen == expected
 
 
 def _sample_efficiency(monkeypatch):  # type: ignore[no-untyped-def]
@@ -328,10 +338,12 @@ def test_a_sweep_with_other_settings_does_not_take_the_folders_runs_for_its_own(
 
     def fake_run(spec: RunSpec) -> list:
         ran.append(spec.overrides)
+        assert spec.eval_points == 4  # the sweep's own count, which bounds the mid-run evaluations
         return [compare.EvalRow(spec.algo, spec.env_id, spec.seed, spec.budget, 1.0, -150.0, 1.0)]
 
     monkeypatch.setattr(compare, "run_one", fake_run)
-    argv = ["--algos", "psmpc", "--envs", "Pendulum-v1", "--seeds", "0", "--workers", "1", "--out", str(tmp_path)]
+    argv = ["--algos", "psmpc", "--envs", "Pendulum-v1", "--seeds", "0", "--workers", "1", "--eval-points", "4"]
+    argv += ["--out", str(tmp_path)]
     sample_efficiency.main(argv)
     with pytest.raises(SystemExit):
         sample_efficiency.main([*argv, "--overrides", '{"optimizer": "icem"}'])
