@@ -67,15 +67,22 @@ def load_policy_file(cls: type[BasePolicy], path: Any, device: th.device | str =
     as other weights without a word; the archive is checked first.
     """
     name = cls.__name__
+    if hasattr(path, "read") and not (hasattr(path, "seekable") and path.seekable()):
+        path = io.BytesIO(path.read())  # a stream: read once, so the archive can be checked and then loaded
     try:
-        if isinstance(path, (str, os.PathLike)) and zipfile.is_zipfile(path):
+        rewind = path.tell() if hasattr(path, "read") else None
+        checkable = isinstance(path, (str, os.PathLike)) or rewind is not None
+        damaged = None
+        if checkable and zipfile.is_zipfile(path):
             with zipfile.ZipFile(path) as archive:
                 damaged = archive.testzip()
-            if damaged is not None:
-                raise ValueError(
-                    f"Could not load an {name} from {str(path)!r}: the file is corrupt (its member {damaged!r} fails "
-                    "its CRC check)"
-                )
+        if rewind is not None:
+            path.seek(rewind)  # a file object is read again from where it was given
+        if damaged is not None:
+            raise ValueError(
+                f"Could not load an {name} from {str(path)!r}: the file is corrupt (its member {damaged!r} fails its "
+                "CRC check)"
+            )
         return BasePolicy.load.__func__(cls, path, device)  # type: ignore[attr-defined]
     except (FileNotFoundError, IsADirectoryError, PermissionError):
         raise

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import io
 import pathlib
+import pickle
 import sys
 import time
 import warnings
@@ -72,6 +73,8 @@ def _is_count(value: Any, least: int) -> bool:
     return not isinstance(value, bool) and isinstance(value, (int, np.integer)) and bool(value >= least)
 
 
+# SB3's load warns with this for each saved object it could not unpickle (and goes on without it).
+_UNRESTORED_PREFIX = "Could not deserialize object "
 RELABEL_MODES = ("ensemble-mean", "member", "executed", "executed+ensemble-mean", "executed+member")
 LABEL_SOURCES = ("buffer", "actor")
 FINAL_RELABEL_FITS = ("final", "kept")
@@ -1278,7 +1281,23 @@ class PSMPC(BaseAlgorithm):
     def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
         """SB3's ``load_replay_buffer``; ``truncate_last_traj`` is taken for its signature and has nothing to do
         here (it only concerns HER's episode buffer: this one stores whole transitions)."""
-        buffer = load_from_pkl(path, self.verbose)
+        try:
+            buffer = load_from_pkl(path, self.verbose)
+        except (pickle.UnpicklingError, EOFError, zipfile.BadZipFile, AttributeError, ImportError) as error:
+            names = zip_member_names(path) if isinstance(path, (str, pathlib.Path)) else None
+            if names is not None and "data" in names:
+                raise ValueError(
+                    f"{str(path)!r} is a model file (PSMPC.save), not a replay buffer: pass the buffer's own file "
+                    "(model.save_replay_buffer; CheckpointCallback writes it as *_replay_buffer_*_steps.pkl)"
+                ) from error
+            raise ValueError(
+                f"Could not load a replay buffer from {str(path)!r}: the file is truncated or corrupt ({error})"
+            ) from error
+        if not isinstance(buffer, TransitionBuffer):
+            raise ValueError(
+                f"{str(path)!r} holds a {type(buffer).__name__}, not this package's TransitionBuffer: a replay buffer "
+                "of another algorithm cannot be refitted on (it keeps no raw next states of episode ends)"
+            )
         mismatched = self._buffer_mismatch(buffer)
         if mismatched:
             # Caught now: the first refit would fail on a reshape, or fit a model of another env.
@@ -1309,12 +1328,19 @@ class PSMPC(BaseAlgorithm):
             goal_env, env = env, FlattenObservation(env)
         rewind = path.tell() if isinstance(path, io.IOBase) and path.seekable() else None
         with warnings.catch_warnings(record=True) as caught:
-            warnings.filterwarnings("always", message="Could not deserialize object")
+            warnings.filterwarnings("always", message=_UNRESTORED_PREFIX)
             try:
                 data, params, _ = load_from_zip_file(path, custom_objects=custom_objects, device="cpu")
                 missing = [key for key in ("policy_class", "observation_space", "action_space") if key not in (data or {})]
             except (FileNotFoundError, IsADirectoryError, PermissionError):
                 raise  # the path is wrong, not the file
+            except ImportError as error:  # a function saved by reference (reward_fn, ...) whose module is not here
+                raise ValueError(
+                    f"Could not load a {cls.__name__} model from {path!r}: it refers to module {error.name!r}, which "
+                    f"cannot be imported here ({error}). Make that module importable (the one defining the model's "
+                    "reward_fn, termination_fn or another function it was given), or pass the objects that use it to "
+                    "load: custom_objects={'reward_fn': ..., ...}"
+                ) from error
             except (zipfile.BadZipFile, EOFError, RuntimeError, KeyError, ValueError, OSError) as error:
                 cls._refuse_a_policy_file(path, rewind)
                 raise ValueError(
@@ -1322,7 +1348,12 @@ class PSMPC(BaseAlgorithm):
                 ) from error
         unrestored = []
         for warning in caught:
-            name = str(warning.message).removeprefix("Could not deserialize object ").split(".", 1)[0]
+            message = str(warning.message)
+            if not message.startswith(_UNRESTORED_PREFIX):
+                # Another warning (a user's module that warns when unpickling imports it): not ours to judge.
+                warnings.warn_explicit(warning.message, warning.category, warning.filename, warning.lineno)
+                continue
+            name = message.removeprefix(_UNRESTORED_PREFIX).split(".", 1)[0]
             if name == "lr_schedule":  # rebuilt from learning_rate by _setup_model: SB3's warning is enough
                 warnings.warn(warning.message, stacklevel=2)
             elif name not in missing:

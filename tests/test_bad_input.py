@@ -265,6 +265,10 @@ def test_a_policy_file_that_is_cut_flipped_or_another_policys_is_named(tiny_kwar
     (tmp_path / "flipped.pt").write_bytes(bytes(flipped))
     with pytest.raises(ValueError, match=r"Could not load an ActorPolicy.*corrupt .*CRC"):
         ActorPolicy.load(str(tmp_path / "flipped.pt"))
+    with pytest.raises(ValueError, match=r"Could not load an ActorPolicy.*corrupt .*CRC"):  # a file object too
+        ActorPolicy.load(io.BytesIO(bytes(flipped)))
+    with open(tmp_path / "actor.pt", "rb") as file:  # a good one loads after its check
+        assert isinstance(ActorPolicy.load(file), ActorPolicy)
     with pytest.raises(ValueError, match=r"holds no ActorPolicy .*model.policy.save is an MPCPolicy"):
         ActorPolicy.load(str(tmp_path / "mpc.pt"))
     with pytest.raises(ValueError, match=r"holds no MPCPolicy .*export_actor an ActorPolicy"):
@@ -483,11 +487,47 @@ def test_an_object_that_cannot_be_unpickled_is_named_with_the_fix(saved_model, t
     assert loaded.reward_fn is None and not loaded.policy.learn_reward
 
 
-def _pickled_missing_function() -> str:
+def _pickled_missing_function(module: str = "sb3_psmpc.rewards", name: str = "no_such_reward") -> str:
     import base64
 
     # pickle's reference to a module attribute (protocol 0, GLOBAL) that the module no longer has.
-    return base64.b64encode(b"csb3_psmpc.rewards\nno_such_reward\n.").decode()
+    return base64.b64encode(f"c{module}\n{name}\n.".encode()).decode()
+
+
+def _with_reward_fn_reference(saved_model, path, module: str, name: str):  # type: ignore[no-untyped-def]
+    def set_reward_fn(member: str, payload: bytes) -> bytes:
+        if member != "data":
+            return payload
+        data = json.loads(payload)
+        data["reward_fn"] = {":type:": "<class 'function'>", ":serialized:": _pickled_missing_function(module, name)}
+        return json.dumps(data).encode()
+
+    rewrite_zip(saved_model, path, set_reward_fn)
+    return path
+
+
+def test_a_reward_fn_module_that_warns_on_import_loads_and_its_warning_is_passed_on(
+    saved_model, tmp_path, monkeypatch
+) -> None:
+    # Every warning recorded while reading the file counted as an object not restored: the module's own notice
+    # was reported as corrupt data, and a second load in the same process (module imported) succeeded.
+    (tmp_path / "warning_reward_module.py").write_text(
+        "import warnings\n"
+        "warnings.warn('warning_reward_module: this reward API is experimental', UserWarning)\n"
+        "def reward(obs, action, next_obs):\n"
+        "    return -(next_obs[:, 0] ** 2)\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    path = _with_reward_fn_reference(saved_model, tmp_path / "warning.zip", "warning_reward_module", "reward")
+    with pytest.warns(UserWarning, match="this reward API is experimental"):
+        loaded = PSMPC.load(path)
+    assert loaded.reward_fn.__module__ == "warning_reward_module"
+
+
+def test_a_reward_fn_whose_module_is_missing_is_named_with_the_fix(saved_model, tmp_path) -> None:
+    path = _with_reward_fn_reference(saved_model, tmp_path / "missing.zip", "no_such_module_here", "reward")
+    with pytest.raises(ValueError, match="refers to module 'no_such_module_here', which cannot be imported here"):
+        PSMPC.load(path)
 
 
 def test_the_reward_choice_is_saved_so_a_load_fits_the_weights(tiny_kwargs, tmp_path, monkeypatch) -> None:
@@ -536,6 +576,22 @@ def test_a_replay_buffer_of_another_env_or_n_envs_is_refused(tiny_kwargs, tmp_pa
     same = PSMPC("MlpPolicy", "Pendulum-v1", **tiny_kwargs)
     same.load_replay_buffer(tmp_path / "buffer")
     assert same.replay_buffer.num_transitions() == 60
+    # A cut file, the checkpoint's model file given for its buffer (they lie side by side), another algorithm's
+    # buffer: each was a bare pickle error, or a buffer that fails at the first refit.
+    raw = (tmp_path / "buffer.pkl").read_bytes()
+    (tmp_path / "cut.pkl").write_bytes(raw[: len(raw) // 2])
+    with pytest.raises(ValueError, match="Could not load a replay buffer from .*cut.pkl.*truncated or corrupt"):
+        same.load_replay_buffer(tmp_path / "cut.pkl")
+    pendulum.save(tmp_path / "model.zip")
+    with pytest.raises(ValueError, match="is a model file .PSMPC.save., not a replay buffer"):
+        same.load_replay_buffer(tmp_path / "model.zip")
+    from stable_baselines3 import SAC
+
+    sac = SAC("MlpPolicy", "Pendulum-v1", buffer_size=100, policy_kwargs=dict(net_arch=[8]))
+    sac.save_replay_buffer(tmp_path / "sac_buffer")
+    with pytest.raises(ValueError, match="holds a ReplayBuffer, not this package's TransitionBuffer"):
+        same.load_replay_buffer(tmp_path / "sac_buffer")
+    assert same.replay_buffer.num_transitions() == 60  # the good buffer is kept
 
 
 def test_load_refuses_the_settings_the_constructor_refuses(saved_model) -> None:
