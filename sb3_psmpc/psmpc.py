@@ -1212,8 +1212,7 @@ class PSMPC(BaseAlgorithm):
         return [
             *super()._excluded_save_params(),
             "replay_buffer",
-            "_plan_state",
-        ]
+        ]  # _plan_state is saved: a load(force_reset=False) goes on with the episode, its member and warm start
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         # The policy's state dict holds every weight: ensemble members, logvar bounds, input normaliser, actor.

@@ -735,6 +735,28 @@ def test_save_load_roundtrip_identical_actions_and_continue(tiny_kwargs, tmp_pat
     assert loaded.num_timesteps == 350
 
 
+def test_a_load_that_goes_on_with_the_episode_keeps_its_thompson_member_and_plan(tiny_kwargs, tmp_path) -> None:
+    # load(force_reset=False) continues the running episode; the member it was planned with was not saved, so a
+    # new one was drawn mid-episode (and the warm start lost), against "one member for the whole episode".
+    env = make_vec_env("Pendulum-v1", n_envs=1, seed=0)
+    model = PSMPC("MlpPolicy", env, seed=0, **{**tiny_kwargs, "ensemble_size": 5, "num_particles": 5})
+    model.learn(250)  # 50 steps into an MPC episode
+    assert model._plan_state is not None
+    member, plan = int(model._plan_state[1][0]), model._plan_state[0].copy()
+    model.save(tmp_path / "mid_episode.zip")
+    members = []
+    for seed in range(4):
+        loaded = PSMPC.load(tmp_path / "mid_episode.zip", env=env, force_reset=False, seed=seed)
+        assert loaded._plan_state is not None
+        np.testing.assert_array_equal(loaded._plan_state[0], plan)
+        loaded.learn(1, reset_num_timesteps=False)
+        members.append(int(loaded._plan_state[1][0]))
+    assert members == [member] * 4
+    reset = PSMPC.load(tmp_path / "mid_episode.zip", env=env, seed=0)  # force_reset: a new episode, a new draw
+    reset.learn(1, reset_num_timesteps=False)
+    assert reset._plan_state is not None and int(reset._plan_state[1][0]) >= 0
+
+
 def test_each_refit_uses_the_models_weight_decay_also_after_load(tiny_kwargs, tmp_path) -> None:
     """The Adam of the policy (restored on load, with its moments) kept the weight decay it was built with:
     PSMPC.load(path, weight_decay=0.0) reported 0.0 and refitted with the saved 5e-5."""
