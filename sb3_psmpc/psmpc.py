@@ -136,6 +136,8 @@ class PSMPC(BaseAlgorithm):
     :param train_freq: refit the model after this many iterations of Algorithm 2 (line 13) of each env, counted
         in finished episodes summed over all envs: an iteration is one MPC episode, plus ``actor_episodes_per_iter``
         actor episodes when ``distill=True``, so a refit comes every ``train_freq * n_envs * (1 + ...)`` episodes
+        (with episodes of unequal lengths in different envs, that refit may come inside one env's iteration:
+        between its MPC episode and its actor episodes)
     :param model_epochs: maximum epochs of one refit (early stopping on the holdout set may stop sooner)
     :param batch_size: minibatch size of model training
     :param learning_rate: Adam learning rate of the model, or a schedule of the remaining progress (read at each refit)
@@ -918,7 +920,10 @@ class PSMPC(BaseAlgorithm):
         if terminal_cost_solved is not None:
             self.logger.record("train/terminal_cost_solved", float(terminal_cost_solved))
         self._n_updates += 1
-        self._episodes_since_fit = 0
+        # Episodes past this iteration's (two envs ending on one step) count towards the next refit, as the
+        # train_freq docstring counts them; the first fit starts the count afresh (the random phase's episodes).
+        first_fit = self._n_updates == 1
+        self._episodes_since_fit = 0 if first_fit else max(0, self._episodes_since_fit - self._episodes_per_iteration)
         self.logger.record("train/learning_rate", learning_rate)
         self.logger.record("train/model_loss", report.train_loss)
         self.logger.record("train/holdout_mse", report.holdout_mse)

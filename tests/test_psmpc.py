@@ -331,6 +331,26 @@ def test_with_two_envs_a_refit_comes_after_each_envs_mpc_and_actor_episodes(tiny
     assert fits == [50, 200, 400]  # [50, 100, 200, 300, 400]: a refit between each env's MPC and actor episodes
 
 
+def test_with_envs_of_unequal_episodes_every_finished_episode_counts_towards_a_refit(tiny_kwargs) -> None:
+    # Two envs ending on one step took the count past the threshold (1 -> 3 of 2), and the refit zeroed it: 50
+    # episodes gave 20 refits instead of the 25 that train_freq documents.
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    env = DummyVecEnv([lambda: PointEnv(max_steps=10), lambda: PointEnv(max_steps=15)])
+    model = PSMPC("MlpPolicy", env, seed=0, reward_fn=point_reward, **{**tiny_kwargs, "learning_starts": 2})
+    fits: list[int] = []
+    train = model.train
+
+    def recording_train() -> None:
+        fits.append(model.num_timesteps)
+        train()
+
+    model.train = recording_train  # type: ignore[method-assign]
+    model.learn(2 * 300)  # 300 steps of each env: 30 + 20 episodes, after a first fit at the first step
+    assert fits[0] == 2 and model._episode_num == 50
+    assert len(fits) - 1 == 50 // model._episodes_per_iteration == 25
+
+
 def test_the_reward_check_runs_again_on_an_env_given_by_load_or_set_env(tiny_kwargs, tmp_path) -> None:
     import warnings
 
