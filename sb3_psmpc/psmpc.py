@@ -217,7 +217,10 @@ class PSMPC(BaseAlgorithm):
         Algorithm 2 warm-starts from fit to fit is fitted on labels that change under it; on the arm a fresh fit of a
         whole run's own kept labels scored 0.94-0.99 of the planner where the run's last fit scored 0.87-0.89 (seeds
         0-1), and a seed 2 run with this option 0.98 (docs/benchmarks.md, "Distillation", twenty-fourth and
-        twenty-fifth sessions). Costs ``actor_epochs`` over every kept label
+        twenty-fifth sessions). Costs ``actor_epochs`` over every kept label. This final fit, and the final
+        relabelling, come at the end of each ``learn`` call that reaches its budget: a run trained in several calls
+        makes one per call, and the next call goes on from the actor the last one returned (its labels aged as in
+        one call)
     :param plan_with_actor: every plan also scores the actor's own action sequence as one more candidate of each
         CEM iteration (TD-MPC2's policy prior), so the planner keeps what the actor does when the model rates it
         higher than anything the search found; needs ``distill=True``
@@ -714,16 +717,21 @@ class PSMPC(BaseAlgorithm):
             # returned (and saved, and evaluated) has learned from every episode it collected.
             self._fit_iteration()
             self._dump_due = log_interval is not None
-        if self._dump_due:
-            self._dump_logs()
-            self._dump_due = False
         final_fit = self.final_relabel_states > 0 or self.final_fresh_actor
         if final_fit and self.num_timesteps >= total_timesteps and self._actor_fits > 0:  # the budget reached, an actor fitted
+            # Not on the clock label_max_age ages by: a run continued by another learn(reset_num_timesteps=False)
+            # keeps the labels one learn of the whole budget would (an MPC episode's executed labels, still waiting
+            # for their iteration's fit, were one fit too old for label_max_age=1 and dropped).
+            actor_fits = self._actor_fits
             if self.final_relabel_states > 0:
                 self.relabel_with_final_planner(self.final_relabel_states, fresh=self.final_fresh_actor)
             else:
                 self.refit_actor("kept", fresh=True)
+            self._actor_fits = actor_fits
+            self._dump_due = self._dump_due or log_interval is not None  # one row with the last refit's
+        if self._dump_due:
             self._dump_logs()
+            self._dump_due = False
         callback.on_training_end()
         return self
 
@@ -1076,7 +1084,8 @@ class PSMPC(BaseAlgorithm):
         """One more actor fit on D' as it stands, with no new labels: on its newest chunk of labels alone
         (``"final"``, after :meth:`relabel_with_final_planner` the final planner's) or on every chunk D' holds
         (``"kept"``: what the last fit saw, as ``label_max_age`` kept it, and any executed labels collected since).
-        It counts as an actor fit (the clock ``label_max_age`` ages by).
+        Called by you, it counts as an actor fit (the clock ``label_max_age`` ages by); the one ``learn`` ends with
+        (``final_fresh_actor``, ``final_relabel_states``) does not.
 
         :param fit_on: ``"final"`` or ``"kept"``
         :param fresh: fit a newly initialised actor of the same size and features, with its own optimiser, instead

@@ -635,7 +635,7 @@ def test_final_relabel_refits_the_actor_on_the_final_planners_labels_of_recent_s
     plain, relabelled = run(0), run(300)
     # The relabelling comes after the last env step: the same data, one more actor fit.
     np.testing.assert_array_equal(plain.replay_buffer.all_transitions().obs, relabelled.replay_buffer.all_transitions().obs)
-    assert relabelled._actor_fits == plain._actor_fits + 1
+    assert relabelled._actor_fits == plain._actor_fits  # learn's final fit is not on the label clock
     final = relabelled.replay_buffer.label_chunks[-1]
     np.testing.assert_array_equal(final.states, relabelled.replay_buffer.all_transitions().obs[-300:])
     assert final.labels.shape == (300, 1) and (np.abs(final.labels) <= 2.0).all()
@@ -737,6 +737,41 @@ def test_final_fresh_actor_ends_learn_with_a_new_actor_fitted_on_what_the_last_f
     for bad in (dict(final_fresh_actor=True), dict(distill=True, final_fresh_actor="yes")):
         with pytest.raises(ValueError, match="final_fresh_actor"):
             PSMPC("MlpPolicy", "Pendulum-v1", **bad)  # type: ignore[arg-type]
+
+
+def test_a_final_fresh_actor_run_in_two_learn_calls_ages_labels_as_one_call_and_logs_each_step_once(tiny_kwargs) -> None:
+    # The fit learn ends with advanced the label clock: continued by a second learn, the first call's pending MPC
+    # labels were one fit too old for label_max_age=1, and the next Algorithm 2 fit trained on 5 labels, not 25. That
+    # fit also wrote a row of its own (one with log_interval=None, a second one at the last step otherwise).
+    from conftest import PointEnv, point_reward
+    from stable_baselines3.common.logger import KVWriter, Logger
+
+    class Capture(KVWriter):
+        def __init__(self) -> None:
+            self.dumps: list[dict] = []
+
+        def write(self, key_values, key_excluded, step=0) -> None:  # type: ignore[no-untyped-def]
+            self.dumps.append(dict(key_values))
+
+    kwargs = dict(distill=True, actor_epochs=1, relabel="executed+member", label_states_per_iter=5, label_max_age=1)
+    kwargs.update(final_fresh_actor=True, **{**tiny_kwargs, "learning_starts": 20})
+
+    def run(chunks: list[int], log_interval: int | None = 1) -> list[dict]:
+        model = PSMPC("MlpPolicy", PointEnv(max_steps=20), seed=0, reward_fn=point_reward, **kwargs)
+        capture = Capture()
+        model.set_logger(Logger(folder=None, output_formats=[capture]))
+        for i, steps in enumerate(chunks):
+            model.learn(steps, reset_num_timesteps=i == 0, log_interval=log_interval)
+        return capture.dumps
+
+    def algorithm2_fits(dumps: list[dict]) -> list[tuple[int, int]]:
+        return [(d["time/total_timesteps"], d["train/actor_dataset_size"]) for d in dumps if "train/actor_dataset_size" in d]
+
+    whole, chunked = run([120]), run([80, 40])
+    assert algorithm2_fits(whole) == algorithm2_fits(chunked) == [(20, 5), (60, 25), (100, 25)]
+    steps = [d["time/total_timesteps"] for d in whole]
+    assert len(steps) == len(set(steps)) and "train/actor_final_nll" in whole[-1] and steps[-1] == 120
+    assert run([60], log_interval=None) == []
 
 
 def test_the_benchmarks_refit_again_starts_each_refit_from_the_actor_before_the_relabelling(tiny_kwargs, monkeypatch) -> None:
