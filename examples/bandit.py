@@ -179,8 +179,10 @@ def run_bandit(
     :param members: ensemble size.
     :param steps: training steps per refit.
     :param kappa: UCB weight.
-    :param grid: candidate actions.
-    :return: per-round (noise-free) regret, shape (rounds,).
+    :param grid: candidate actions: the bandit's arms, the only actions a strategy can choose.
+    :return: per-round (noise-free) regret against the best arm of ``grid``, shape (rounds,). That is the optimum
+        of this arm set; with a grid that misses ``a = 7.5`` (the default 201 points hold it) it is below the
+        reward function's own optimum, by 0.01 at ``--grid 51``.
     """
     init_rng = np.random.default_rng(seed)
     a = init_rng.uniform(ACTION_LOW, ACTION_HIGH, size=n_init)
@@ -312,7 +314,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         for strategy in STRATEGIES:
             regrets[strategy] = np.stack([run(strategy, seed) for seed in range(args.seeds)])
 
-        print(f"\n{args.rounds} rounds, {args.seeds} seeds, best action {grid[np.argmax(reward_function(grid))]:.2f}")
+        best_arm = grid[np.argmax(reward_function(grid))]
+        print(f"\n{args.rounds} rounds, {args.seeds} seeds, best arm of the grid {best_arm:.2f} (regret against it)")
         print(f"{'strategy':<10} {'cumulative regret':>20} {'final-round regret':>19}")
         for name, reg in regrets.items():
             cum = reg.sum(axis=1)

@@ -152,6 +152,30 @@ def test_lqr_matrix_case_against_reference() -> None:
         assert _closed_loop_cost(a, b, q, r, k + 0.05 * rng.standard_normal(k.shape), x0) > cost
 
 
+@pytest.mark.parametrize("method", ["doubling", "fixed_point"])
+def test_lqr_gain_is_the_same_for_a_scaled_cost_and_an_output_weighted_psd_q(
+    method: Literal["doubling", "fixed_point"],
+) -> None:
+    dt = 0.05
+    a = np.eye(4) + dt * np.eye(4, k=2)  # the planar point mass
+    b = np.vstack([0.5 * dt**2 * np.eye(2), dt * np.eye(2)])
+    q, r = np.diag([10.0, 10.0, 1.0, 1.0]), 0.1 * np.eye(2)
+    k_ref, p_ref = dlqr(a, b, q, r, method=method)
+    # (c Q, c R) has the same gain and c P: the stopping test was absolute below |P| = 1 (3% off at 1e-12, 90% at 1e-14).
+    for scale in (1e-6, 1e-12, 1e-14):
+        k, p = dlqr(a, b, scale * q, scale * r, method=method)
+        np.testing.assert_allclose(k, k_ref, rtol=1e-6, atol=1e-9 * np.abs(k_ref).max())
+        np.testing.assert_allclose(p / scale, p_ref, rtol=1e-6, atol=1e-9 * np.abs(p_ref).max())
+    # Q = C^T C weights two outputs: PSD by construction, with round-off eigenvalues near -1e-12 at entries ~30.
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        c = 30.0 * rng.normal(size=(2, 4))
+        k, p = dlqr(a, b, c.T @ c, np.eye(2), method=method)
+        assert np.abs(np.linalg.eigvals(a - b @ k)).max() < 1.0
+    with pytest.raises(ValueError, match="smallest eigenvalue is -0.001"):
+        dlqr(a, b, np.diag([1.0, 1.0, 1.0, -1e-3]), np.eye(2), method=method)  # a truly indefinite Q is still refused
+
+
 def test_lqr_rejects_bad_problems() -> None:
     with pytest.raises(RuntimeError):
         solve_discrete_are([[2.0]], [[0.0]], [[1.0]], [[1.0]])  # unstable and uncontrollable

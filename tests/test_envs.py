@@ -28,6 +28,7 @@ from sb3_psmpc.envs import (
     point_mass_termination,
 )
 from sb3_psmpc.envs.arm_model import ARM_JOINTS, ARM_XML_PATH, arm_xml
+from sb3_psmpc.envs.kinematics import ARM_OBS_DIM
 
 ARM_REACH = sum(abs(j.offset[0]) for j in ARM_JOINTS) + 0.15  # link lengths + fingertip offset
 
@@ -260,3 +261,15 @@ def test_point_mass_reward_and_options(point_mass: gym.Env) -> None:
     # Random targets lie in the configured square and differ between seeds.
     targets = np.array([point_mass.reset(seed=s)[0][4:] for s in range(5)])
     assert np.all(np.abs(targets) <= 1.0) and len(np.unique(targets[:, 0])) == 5
+
+
+def test_the_arm_reward_has_gradients_after_a_plan_evaluated_it_in_inference_mode() -> None:
+    # The kinematics' cached constants were made by the first call: after a plan (inference_mode), inference tensors,
+    # with which any gradient through the reward raised "Inference tensors cannot be saved for backward".
+    with torch.inference_mode():
+        arm_reward(torch.zeros(8, ARM_OBS_DIM), torch.zeros(8, 7), torch.zeros(8, ARM_OBS_DIM))
+    next_obs = torch.zeros(1, ARM_OBS_DIM, requires_grad=True)
+    arm_reward(torch.zeros(1, ARM_OBS_DIM), torch.zeros(1, 7), next_obs).sum().backward()
+    assert next_obs.grad is not None and float(next_obs.grad.abs().sum()) > 0.0
+    with torch.inference_mode():  # and planning still works after the gradient
+        assert arm_reward(torch.zeros(2, ARM_OBS_DIM), torch.zeros(2, 7), torch.zeros(2, ARM_OBS_DIM)).shape == (2,)

@@ -34,8 +34,13 @@ def _check(
     n, m = b_arr.shape
     if a_arr.shape != (n, n) or q_arr.shape != (n, n) or r_arr.shape != (m, m):
         raise ValueError(f"inconsistent shapes: A {a_arr.shape}, B {b_arr.shape}, Q {q_arr.shape}, R {r_arr.shape}")
-    if not np.allclose(q_arr, q_arr.T) or np.linalg.eigvalsh(q_arr).min() < -1e-12:
+    if not np.allclose(q_arr, q_arr.T):
         raise ValueError("Q must be symmetric positive semi-definite")
+    q_arr = 0.5 * (q_arr + q_arr.T)
+    eigenvalues = np.linalg.eigvalsh(q_arr)
+    # Relative to Q's size: the zero eigenvalues of a Q = C^T C of entries ~30 come out near -1e-12 in round-off.
+    if eigenvalues.min() < -1e-10 * max(1.0, float(np.abs(eigenvalues).max())):
+        raise ValueError(f"Q must be symmetric positive semi-definite (its smallest eigenvalue is {eigenvalues.min():.3g})")
     try:
         np.linalg.cholesky(r_arr)
     except np.linalg.LinAlgError as exc:
@@ -120,7 +125,9 @@ def solve_discrete_are(
 
 
 def _converged(p_new: NDArray[np.float64], p_old: NDArray[np.float64], tol: float) -> bool:
-    return float(np.abs(p_new - p_old).max()) <= tol * max(1.0, float(np.abs(p_new).max()))
+    # Relative, whatever the scale of P: an absolute floor (max(1, |P|)) stopped a (1e-12 Q, 1e-12 R) problem, whose
+    # gain is that of (Q, R), at a gain 3% off (fixed point) or its first iterate (90% off at 1e-14).
+    return float(np.abs(p_new - p_old).max()) <= tol * float(np.abs(p_new).max())
 
 
 def _fixed_point(

@@ -35,9 +35,15 @@ _GOAL = slice(0, 3)
 _QPOS = slice(3, 3 + ARM_N_JOINTS)
 
 
+def _fk_constants(dtype: torch.dtype, device: torch.device) -> tuple[torch.Tensor, ...]:
+    """:func:`_fk_constants_of_mode` for the current inference mode: tensors made under ``inference_mode`` (the
+    planner's) cannot be saved for backward, so a gradient through the kinematics after a plan would raise."""
+    return _fk_constants_of_mode(dtype, device, torch.is_inference_mode_enabled())
+
+
 # Cached per (dtype, device): creating these small tensors on every call cost more than the kinematics of one state.
 @functools.cache
-def _fk_constants(dtype: torch.dtype, device: torch.device) -> tuple[torch.Tensor, ...]:
+def _fk_constants_of_mode(dtype: torch.dtype, device: torch.device, inference: bool) -> tuple[torch.Tensor, ...]:
     """``K`` and ``K^2`` of each joint axis (Rodrigues: ``R(q) = I + sin(q) K + (1 - cos(q)) K^2`` for a unit axis),
     shape (7, 3, 3) each, stacked so that one batched expression gives all seven rotations; the joint offsets
     (7, 3, 1), the base position (3,) and the fingertip offset (3, 1)."""
