@@ -596,6 +596,11 @@ class ICEMOptimizer:
             raise ValueError(f"num_elites must be in (0, population_size={population_size}], got {num_elites}")
         if act_on not in ("best", "elite-mean"):
             raise ValueError(f"act_on must be 'best' or 'elite-mean', got {act_on!r}")
+        if not 0.0 <= keep_elites_fraction <= 1.0:
+            # More than the elites would be carried: the plan state's K (kept_count) would not be what a plan returns.
+            raise ValueError(f"keep_elites_fraction must be in [0, 1], got {keep_elites_fraction}")
+        if iterations < 1:
+            raise ValueError(f"iterations must be >= 1, got {iterations}")
         self.act_on = act_on
         self.population_size = population_size
         self.num_elites = num_elites

@@ -84,9 +84,13 @@ def test_icem_acting_on_the_elite_mean_is_steadier_under_a_noisy_objective() -> 
     assert errors["elite-mean"] < 0.5 * errors["best"], errors
 
 
-def test_icem_refuses_an_unknown_act_on() -> None:
+def test_icem_refuses_an_unknown_act_on_and_settings_that_change_its_state_shape() -> None:
     with pytest.raises(ValueError, match="act_on"):
         ICEMOptimizer(10, 2, 2, act_on="median")
+    with pytest.raises(ValueError, match=r"keep_elites_fraction must be in \[0, 1\], got 1.5"):
+        ICEMOptimizer(10, 2, 2, keep_elites_fraction=1.5)  # 3 kept of 2 elites
+    with pytest.raises(ValueError, match="iterations must be >= 1, got 0"):
+        ICEMOptimizer(10, 2, 0)
 
 
 def test_cem_respects_bounds_when_optimum_is_outside() -> None:
