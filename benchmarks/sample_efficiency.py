@@ -75,7 +75,10 @@ def main(argv: list[str] | None = None) -> None:
         help="env steps per run instead of the env's budget (e.g. SAC at 100,000 on Pusher-v5, the issue's bar)",
     )
     parser.add_argument(
-        "--eval-points", type=int, default=2, help="evaluations per run, evenly spaced, the last at the budget"
+        "--eval-points",
+        type=int,
+        default=2,
+        help="evaluations per run: the first multiples of budget // eval_points, the last at the budget",
     )
     args = parser.parse_args(argv)
     for name in ("budget", "eval_points", "n_eval_episodes", "workers"):
@@ -93,6 +96,8 @@ def main(argv: list[str] | None = None) -> None:
     previous = read_earlier_results(args.out)
     if not args.summarize_only:
         check_settings(parser, args, previous)
+    elif not previous:  # it reads results.csv (and a cut-short sweep's results_new.csv), not progress.csv
+        parser.error(f"--summarize-only: {args.out} holds no results.csv or results_new.csv rows to summarise")
 
     def budget_of(env_id: str) -> int | None:
         return args.budget if args.budget is not None else TARGETS.get(env_id, (None, None))[0]
@@ -102,9 +107,11 @@ def main(argv: list[str] | None = None) -> None:
         assert budget is not None
         return budget
 
-    finished = {
-        (r.algo, r.env_id, r.seed) for r in previous if budget_of(r.env_id) is not None and r.timesteps >= budget_of(r.env_id)
-    }
+    def reached_budget(row: EvalRow) -> bool:
+        budget = budget_of(row.env_id)
+        return budget is not None and row.timesteps >= budget
+
+    finished = {(r.algo, r.env_id, r.seed) for r in previous if reached_budget(r)}
     if args.summarize_only:
         rows = previous
     else:

@@ -58,7 +58,7 @@ EVAL_SEED_OFFSET = 1000
 class RunSpec:
     """One training run of the comparison.
 
-    :param algo: ``"psmpc"``, ``"mpc"`` or ``"sac"``
+    :param algo: ``"psmpc"``, ``"mpc"``, ``"sac"`` or ``"psmpc-actor"`` (PSMPC with distillation, its actor evaluated too)
     :param env_id: gymnasium id
     :param seed: seed of the algorithm and the training env (the eval env gets ``seed + 1000``)
     :param budget: env steps of training
@@ -456,7 +456,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--algos", nargs="+", default=["psmpc", "mpc", "sac"], choices=ALGOS)
     parser.add_argument("--envs", nargs="+", default=["Pendulum-v1"])
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    parser.add_argument("--budget", type=int, default=None, help="env steps (default: the YAML's n_timesteps)")
+    parser.add_argument(
+        "--budget", type=int, default=None, help="env steps (default: the YAML's n_timesteps; 10,000 for an env without one)"
+    )
     parser.add_argument("--eval-freq", type=int, default=None, help="env steps between evaluations (default: budget/2)")
     parser.add_argument("--n-eval-episodes", type=int, default=10)
     parser.add_argument("--workers", type=int, default=2)

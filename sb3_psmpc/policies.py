@@ -293,7 +293,9 @@ class MPCPolicy(BasePolicy):
         save_policy_file(self, path)
 
     @classmethod
-    def load(cls, path: str, device: th.device | str = "auto") -> MPCPolicy:  # type: ignore[override]
+    def load(  # type: ignore[override]
+        cls, path: str | os.PathLike[str] | io.IOBase, device: th.device | str = "auto"
+    ) -> MPCPolicy:
         """SB3's ``load`` of a ``policy.save`` file; a model file, another policy's file or a broken file is named as
         such, not a bare torch error."""
         return load_policy_file(cls, path, device)  # type: ignore[return-value]
@@ -685,7 +687,9 @@ class ActorPolicy(BasePolicy):
         save_policy_file(self, path)
 
     @classmethod
-    def load(cls, path: str, device: th.device | str = "auto") -> ActorPolicy:  # type: ignore[override]
+    def load(  # type: ignore[override]
+        cls, path: str | os.PathLike[str] | io.IOBase, device: th.device | str = "auto"
+    ) -> ActorPolicy:
         """SB3's ``load``; a model file (``PSMPC.save``), another policy's file or a broken file is named as such,
         not a bare torch error."""
         return load_policy_file(cls, path, device)  # type: ignore[return-value]

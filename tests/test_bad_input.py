@@ -284,8 +284,9 @@ def test_a_policy_that_cannot_be_saved_leaves_the_file_at_its_path_as_it_was(tin
     from sb3_psmpc.policies import ActorPolicy, MPCPolicy
     from sb3_psmpc.rewards import get_reward_spec
 
-    pendulum = get_reward_spec("Pendulum-v1").reward_fn
-    assert pendulum is not None
+    spec = get_reward_spec("Pendulum-v1")
+    assert spec is not None and spec.reward_fn is not None
+    pendulum = spec.reward_fn
     # A lambda reward_fn is valid (PSMPC.save stores it by value): its policy saves and loads too.
     model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, reward_fn=lambda obs, act, nxt: pendulum(obs, act, nxt), **tiny_kwargs)
     model.learn(60)

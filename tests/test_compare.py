@@ -375,3 +375,12 @@ def test_the_sample_efficiency_script_refuses_bad_arguments_by_name(args, messag
     with pytest.raises(SystemExit):
         sample_efficiency.main(["--algos", "psmpc", "--seeds", "0", "--out", str(tmp_path), *args])
     assert message in capsys.readouterr().err
+
+
+def test_summarize_only_on_a_folder_without_results_says_so(tmp_path, monkeypatch, capsys) -> None:
+    # It read results.csv alone: a folder holding only progress.csv got an empty summary and then a matplotlib error.
+    sample_efficiency = _sample_efficiency(monkeypatch)
+    (tmp_path / "progress.csv").write_text("algo,env_id,seed,timesteps,train_seconds,eval_mean,eval_std\n")
+    with pytest.raises(SystemExit):
+        sample_efficiency.main(["--summarize-only", "--out", str(tmp_path)])
+    assert "holds no results.csv or results_new.csv rows to summarise" in capsys.readouterr().err

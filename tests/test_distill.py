@@ -753,8 +753,8 @@ def test_a_final_fresh_actor_run_in_two_learn_calls_ages_labels_as_one_call_and_
         def write(self, key_values, key_excluded, step=0) -> None:  # type: ignore[no-untyped-def]
             self.dumps.append(dict(key_values))
 
-    kwargs = dict(distill=True, actor_epochs=1, relabel="executed+member", label_states_per_iter=5, label_max_age=1)
-    kwargs.update(final_fresh_actor=True, **{**tiny_kwargs, "learning_starts": 20})
+    kwargs: dict[str, Any] = dict(distill=True, actor_epochs=1, relabel="executed+member", label_states_per_iter=5)
+    kwargs.update(label_max_age=1, final_fresh_actor=True, **{**tiny_kwargs, "learning_starts": 20})
 
     def run(chunks: list[int], log_interval: int | None = 1) -> list[dict]:
         model = PSMPC("MlpPolicy", PointEnv(max_steps=20), seed=0, reward_fn=point_reward, **kwargs)
@@ -852,7 +852,7 @@ def test_actor_numpy_predict_follows_replaced_weights_and_takes_reversed_observa
 def test_label_from_buffer_does_not_label_the_pending_actor_states_of_a_loaded_buffer(tmp_path) -> None:
     # A buffer saved by a label_from="actor" run mid-iteration holds its pending actor states; a model loaded with
     # label_from="buffer" labelled those alone (the choice went by whether there were any).
-    kwargs = dict(distill=True, relabel="executed+member", label_states_per_iter=6, actor_epochs=2)
+    kwargs: dict[str, Any] = dict(distill=True, relabel="executed+member", label_states_per_iter=6, actor_epochs=2)
     model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, label_from="actor", **kwargs, **{**TINY, "learning_starts": 50})
     model.learn(300)  # fit at 50, MPC to 200, an actor episode under way
     pending = {tuple(state.round(6)) for chunk in model.replay_buffer.actor_states for state in chunk}

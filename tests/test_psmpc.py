@@ -284,7 +284,7 @@ def test_the_episode_a_new_learns_reset_starts_gets_its_own_member_and_plan(tiny
         seen.append(tuple(np.array(part, copy=True) for part in state) + (np.array(episode_start),))
         return action, new_state
 
-    model.policy.plan = recording_plan  # type: ignore[method-assign]
+    model.policy.plan = recording_plan  # type: ignore[method-assign,assignment]
     model.learn(40)  # resets the env: 30 random steps, then plans inside the new episode
     mean, members, _, episode_start = seen[0]
     fresh_mean, fresh_members, _ = model.policy.initial_state(1)
@@ -1032,7 +1032,11 @@ def test_giving_the_known_reward_as_reward_fn_leaves_the_random_phase_of_the_see
     from sb3_psmpc.rewards import pendulum_reward
 
     runs = []
-    for extra in ({}, {"reward_fn": pendulum_reward, "termination_fn": lambda o, a, n: th.zeros(len(o), dtype=th.bool)}):
+    extras: tuple[dict[str, Any], ...] = (
+        {},
+        {"reward_fn": pendulum_reward, "termination_fn": lambda o, a, n: th.zeros(len(o), dtype=th.bool)},
+    )
+    for extra in extras:
         model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, **{**tiny_kwargs, "learning_starts": 40}, **extra)
         model.learn(30)
         runs.append(model.replay_buffer.all_transitions().actions)

@@ -202,7 +202,9 @@ def test_known_rewards_keep_extra_leading_dims(env_id: str) -> None:
     # values of the wrong rows, silently. Each leading index must score as its own flat batch does.
     spec = REWARD_SPECS[env_id]
     env = gym.make(env_id)
-    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    obs_shape, act_shape = env.observation_space.shape, env.action_space.shape
+    assert obs_shape is not None and act_shape is not None
+    obs_dim, act_dim = obs_shape[0], act_shape[0]
     gen = th.Generator().manual_seed(0)
     obs, next_obs = th.randn(2, 5, obs_dim, generator=gen), th.randn(2, 5, obs_dim, generator=gen)
     action = th.randn(2, 5, act_dim, generator=gen)
