@@ -68,11 +68,16 @@ _COUNT_SETTINGS = {
 }
 
 
+def _env_name(env_id: str | None) -> str:
+    return f"env {env_id!r}" if env_id is not None else "this env (it has no registered id)"
+
+
 def _is_count(value: Any, least: int) -> bool:
     """Whether ``value`` is an int (not a bool) of at least ``least``."""
     return not isinstance(value, bool) and isinstance(value, (int, np.integer)) and bool(value >= least)
 
 
+_GOAL_VEC_ENV = "Pass a GoalEnv (Dict observations) as a gymnasium.Env, not a VecEnv, so PSMPC can flatten it"
 # SB3's load warns with this for each saved object it could not unpickle (and goes on without it).
 _UNRESTORED_PREFIX = "Could not deserialize object "
 RELABEL_MODES = ("ensemble-mean", "member", "executed", "executed+ensemble-mean", "executed+member")
@@ -166,7 +171,8 @@ class PSMPC(BaseAlgorithm):
         :class:`~sb3_psmpc.planning.LQRTerminalCost`'s keyword arguments, or ``None`` (no terminal cost). It holds no
         trained weights, so ``load(path, terminal_cost=...)`` may add one (solved on the loaded ensemble) or drop one
     :param learn_reward: make the ensemble predict the reward; ``None``: only when no reward function is known
-        (resolved when the model is built, and saved resolved, so that a load builds the head its weights fit)
+        (resolved when the model is built, and saved resolved, so that a load builds the head its weights fit).
+        ``True`` with a ``reward_fn`` is refused: the planner would use the learned reward, not the function
     :param planning_dtype: the planner's matmul dtype: ``"auto"`` (bfloat16 on a CPU with native bf16 matmuls,
         AMX or AVX512-BF16, where it was measured 1.6-2.5x faster and close to fp32 on trained models; float32
         elsewhere), ``"float32"`` or ``"bfloat16"``.
@@ -348,7 +354,7 @@ class PSMPC(BaseAlgorithm):
             self._goal_reward_fn = GoalEnvReward(env_id, self._goal_layout, compute_reward, env_spec=env.spec)
             env = FlattenObservation(env)
         elif isinstance(env, VecEnv) and is_goal_space(env.observation_space):
-            raise ValueError("Pass a GoalEnv (Dict observations) as a gymnasium.Env, not a VecEnv, so PSMPC can flatten it")
+            raise ValueError(_GOAL_VEC_ENV)
         if env is not None and not isinstance(env, str) and hasattr(env, "observation_space"):
             _check_observation_space(env.observation_space)  # before SB3's own, less specific, checks
         super().__init__(
@@ -452,6 +458,14 @@ class PSMPC(BaseAlgorithm):
         termination_fn = user_termination_fn if user_termination_fn is not None else (spec.termination_fn if spec else None)
         learn_reward = self.learn_reward if self.learn_reward is not None else reward_fn is None
         changed = getattr(self, "_changed_reward_kwargs", None)
+        if learn_reward and user_reward_fn is not None:
+            # The planner takes the reward from the ensemble's head then: the function would be kept, saved and shown
+            # as the model's reward_fn, and never called.
+            raise ValueError(
+                "reward_fn was given, but this model learns its reward (learn_reward=True; a loaded model keeps the "
+                "choice it was trained with, so its weights fit) and plans with the learned one, not with reward_fn. "
+                "Pass one or the other: to plan with reward_fn, make a new model with it (learn_reward unset or False)"
+            )
         if not learn_reward and reward_fn is None:
             none_known = (
                 f"the one known for this env id assumes other settings than the env was made with ({changed})"
@@ -481,7 +495,7 @@ class PSMPC(BaseAlgorithm):
                 )
         elif learn_reward and self.learn_reward is None:
             warnings.warn(
-                f"No reward function is known for env {self.env_id!r} and none was given (reward_fn=...): the ensemble "
+                f"No reward function is known for {_env_name(self.env_id)} and none was given (reward_fn=...): the ensemble "
                 "will LEARN the reward, which plans worse than an exact one. Pass reward_fn, or register one with "
                 "sb3_psmpc.register_reward.",
                 stacklevel=3,
@@ -506,6 +520,12 @@ class PSMPC(BaseAlgorithm):
             raise ValueError(
                 f"{what} must return a torch tensor of shape (batch,), one value per transition: for obs of shape "
                 f"({n}, {obs.shape[1]}) and actions ({n}, {act.shape[1]}) it returned {shape}, expected ({n},)"
+            )
+        if out.is_floating_point() and not bool(th.isfinite(out).all()):
+            # The planner scores a non-finite return as the worst one: all candidates would tie, without a word.
+            raise ValueError(
+                f"{what} returned NaN or inf on sample transitions (standard-normal observations, uniform actions): "
+                f"{out.tolist()}; it must give a finite value for every transition the model may predict"
             )
 
     def _check_settings(self) -> None:
@@ -1173,7 +1193,16 @@ class PSMPC(BaseAlgorithm):
         if self._vec_normalize_env is not None:
             # Checked first: un-normalising broadcasts, and would stretch a wrong-shaped observation to a valid one.
             is_vectorized_observation(np.asarray(observation), self.observation_space)
-            observation = cast(np.ndarray, self._vec_normalize_env.unnormalize_obs(np.asarray(observation)))
+            vec_normalize = self._vec_normalize_env
+            if vec_normalize.norm_obs and (np.abs(np.asarray(observation)) >= vec_normalize.clip_obs).any():
+                warnings.warn(
+                    f"This observation was clipped by VecNormalize to +-clip_obs={vec_normalize.clip_obs}: its raw value "
+                    "is lost, and the planner plans from the un-normalised clipped value, a state the env is not in. "
+                    "Give VecNormalize a larger clip_obs (e.g. VecNormalize(env, clip_obs=1e6)), or pass raw "
+                    "observations to model.policy.predict",
+                    stacklevel=2,
+                )
+            observation = cast(np.ndarray, vec_normalize.unnormalize_obs(np.asarray(observation)))
         elif self.env is None and self._env_normalizes_obs:
             raise ValueError(
                 "This model was trained under VecNormalize(norm_obs=True): predict takes the normalised observations "
@@ -1339,6 +1368,8 @@ class PSMPC(BaseAlgorithm):
         goal_env = None
         if isinstance(env, gym.Env) and is_goal_space(env.observation_space):
             goal_env, env = env, FlattenObservation(env)
+        elif isinstance(env, VecEnv) and is_goal_space(env.observation_space):
+            raise ValueError(_GOAL_VEC_ENV)
         rewind = path.tell() if isinstance(path, io.IOBase) and path.seekable() else None
         with warnings.catch_warnings(record=True) as caught:
             warnings.filterwarnings("always", message=_UNRESTORED_PREFIX)
@@ -1427,6 +1458,8 @@ class PSMPC(BaseAlgorithm):
             if self._goal_reward_fn is not None:
                 self._goal_reward_fn.use_env(env)
             env = FlattenObservation(env)
+        elif isinstance(env, VecEnv) and is_goal_space(env.observation_space):
+            raise ValueError(_GOAL_VEC_ENV)
         super().set_env(env, force_reset)
         self._note_obs_normalization()
         self._check_reward_at_fit = True

@@ -466,5 +466,13 @@ class GoalEnvReward:
         desired = next_obs[:, self.layout["desired_goal"]].detach().cpu().numpy()
         compute_reward = self._compute_reward
         assert compute_reward is not None
-        values = np.asarray(compute_reward(achieved, desired, None), dtype=np.float32).reshape(-1)
+        try:
+            values = np.asarray(compute_reward(achieved, desired, None), dtype=np.float32).reshape(-1)
+        except Exception as error:  # the user's env code, deep inside a plan: say what it was called with
+            raise ValueError(
+                f"The GoalEnv's compute_reward failed on a batch of predicted goals ({type(error).__name__}: {error}). "
+                f"The planner calls compute_reward(achieved_goal, desired_goal, info=None) with arrays of shape "
+                f"{achieved.shape} and no info (predicted transitions have none). Make compute_reward work so, or pass "
+                "reward_fn= (a batched torch function of obs, action, next_obs) or learn_reward=True"
+            ) from error
         return th.as_tensor(values, device=next_obs.device)

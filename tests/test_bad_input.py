@@ -90,6 +90,12 @@ def test_reward_fn_wrong_shape(tiny_kwargs) -> None:
     with pytest.raises(ValueError, match=r"shape \(batch,\).*expected \(4,\)"):
         PSMPC("MlpPolicy", PointEnv(), reward_fn=column_reward, **tiny_kwargs)
 
+    def log_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+        return th.log(-next_obs[:, 0].abs())  # NaN everywhere: the planner scored every candidate alike, silently
+
+    with pytest.raises(ValueError, match="reward_fn returned NaN or inf on sample transitions"):
+        PSMPC("MlpPolicy", PointEnv(), reward_fn=log_reward, **tiny_kwargs)
+
 
 def test_fit_filter_of_the_wrong_shape_or_unknown_name(tiny_kwargs) -> None:
     def per_dim(obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
@@ -619,3 +625,60 @@ def test_distillation_refuses_an_action_dim_with_equal_bounds() -> None:
     with pytest.raises(ValueError, match=r"dims \[1\] .* have low == high"):
         PSMPC("MlpPolicy", env, reward_fn=point_reward, distill=True)
     PSMPC("MlpPolicy", env, reward_fn=point_reward)  # no actor: accepted
+
+
+def test_a_reward_fn_given_to_a_model_that_learns_its_reward_is_refused(tiny_kwargs, tmp_path) -> None:
+    # The planner took the reward from the ensemble's head: the function was kept and saved as the model's
+    # reward_fn, and never called (in the constructor, and through load's custom_objects).
+    with pytest.raises(ValueError, match="reward_fn was given, but this model learns its reward"):
+        PSMPC("MlpPolicy", PointEnv(), reward_fn=point_reward, learn_reward=True, **tiny_kwargs)
+    with pytest.warns(UserWarning, match="will LEARN the reward"):
+        learned = PSMPC("MlpPolicy", PointEnv(), seed=0, **tiny_kwargs)
+    learned.save(tmp_path / "learned.zip")
+    with pytest.raises(ValueError, match="reward_fn was given, but this model learns its reward"):
+        PSMPC.load(tmp_path / "learned.zip", custom_objects={"reward_fn": point_reward})
+    assert PSMPC.load(tmp_path / "learned.zip").policy.learn_reward  # the file itself loads
+
+
+class InfoReadingGoalEnv(gym.Env):
+    """A 2-D reach GoalEnv whose compute_reward reads a control cost from ``info`` (the GoalEnv API allows it)."""
+
+    observation_space = spaces.Dict(
+        {key: spaces.Box(-5.0, 5.0, (2,), np.float32) for key in ("observation", "achieved_goal", "desired_goal")}
+    )
+    action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
+        super().reset(seed=seed)
+        self.position = np.zeros(2, np.float32)
+        self.goal = self.np_random.uniform(-2, 2, 2).astype(np.float32)
+        self.steps = 0
+        return self._obs(), {}
+
+    def _obs(self) -> dict[str, np.ndarray]:
+        return {"observation": self.position.copy(), "achieved_goal": self.position.copy(), "desired_goal": self.goal.copy()}
+
+    def step(self, action: np.ndarray) -> tuple[dict, float, bool, bool, dict]:
+        self.position = np.clip(self.position + 0.1 * np.asarray(action, np.float32), -5, 5)
+        self.steps += 1
+        info = {"ctrl_cost": float(0.1 * np.square(action).sum())}
+        return self._obs(), float(self.compute_reward(self.position, self.goal, info)), False, self.steps >= 20, info
+
+    def compute_reward(self, achieved_goal: np.ndarray, desired_goal: np.ndarray, info: Any) -> np.ndarray:
+        return -np.linalg.norm(achieved_goal - desired_goal, axis=-1) - info["ctrl_cost"]
+
+
+def test_a_goal_env_whose_compute_reward_needs_info_and_a_vec_goal_env_are_named(tiny_kwargs, tmp_path) -> None:
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    model = PSMPC("MlpPolicy", InfoReadingGoalEnv(), seed=0, **{**tiny_kwargs, "learning_starts": 30})
+    # The planner calls compute_reward on predicted goals with info=None: the env's own TypeError came from deep
+    # inside a plan.
+    with pytest.raises(ValueError, match=r"compute_reward failed on a batch of predicted goals .*info=None"):
+        model.learn(60)
+    model.save(tmp_path / "goal.zip")
+    # The constructor names a VecEnv of a GoalEnv; load(env=) and set_env gave SB3's "spaces do not match".
+    vec_goal_env = DummyVecEnv([InfoReadingGoalEnv])
+    for call in (lambda: model.set_env(vec_goal_env), lambda: PSMPC.load(tmp_path / "goal.zip", env=vec_goal_env)):
+        with pytest.raises(ValueError, match="Pass a GoalEnv .* as a gymnasium.Env, not a VecEnv"):
+            call()

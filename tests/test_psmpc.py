@@ -966,6 +966,10 @@ def test_a_model_trained_under_vecnormalize_needs_its_statistics_to_predict_afte
     np.testing.assert_allclose(raw_env.predict(raw, deterministic=True)[0], expected, atol=1e-6)
     raw_env.save(tmp_path / "raw.zip")  # now a model of a raw env: loaded alone, it takes raw observations
     np.testing.assert_allclose(PSMPC.load(tmp_path / "raw.zip").predict(raw, deterministic=True)[0], expected, atol=1e-6)
+    # An observation VecNormalize clipped has lost its raw value: predict says so (it planned from a wrong state).
+    clipped = np.array([[env.clip_obs, 0.0, -env.clip_obs]], dtype=np.float32)
+    with pytest.warns(UserWarning, match="clipped by VecNormalize"):
+        model.predict(clipped, deterministic=True)
 
 
 class JumpAtTheEnd(gym.Env):
