@@ -23,7 +23,16 @@ from typing import Any
 
 import numpy as np
 
-from sb3_psmpc.compare import EVAL_SEED_OFFSET, RunSpec, read_earlier_results, run_many, seeded_evaluation, write_csv
+from sb3_psmpc.compare import (
+    EVAL_SEED_OFFSET,
+    RunSpec,
+    check_sweep_settings,
+    read_earlier_results,
+    run_many,
+    seeded_evaluation,
+    sweep_settings,
+    write_csv,
+)
 
 BUDGETS = {"Pendulum-v1": 2_000, "InvertedPendulum-v5": 3_000, "Reacher-v5": 5_000, "sb3_psmpc/Arm7DoFReach-v0": 15_000}
 
@@ -141,12 +150,24 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument("--out", default="results/distill")
     args = parser.parse_args(argv)
+    for name in ("budget", "eval_points", "n_eval_episodes", "workers"):
+        if getattr(args, name) is not None and getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    unknown = [env_id for env_id in args.envs if env_id not in BUDGETS]
+    if unknown and args.budget is None:
+        parser.error(f"no budget is known for {unknown} (only for {list(BUDGETS)}): pass --budget")
+    if not isinstance(args.overrides, dict):
+        parser.error(f"--overrides must be a JSON object of keyword arguments, got {args.overrides!r}")
 
     os.makedirs(args.out, exist_ok=True)
     csv_path = os.path.join(args.out, "results.csv")
+    # Earlier runs in --out are kept and summarised with these (their random baseline with this --n-eval-episodes):
+    # they must have been made with the same settings.
+    earlier = read_earlier_results(args.out)
+    check_sweep_settings(parser, args.out, sweep_settings(args), earlier)
     specs = []
     for env_id in args.envs:
-        budget = args.budget or BUDGETS[env_id]
+        budget = args.budget if args.budget is not None else BUDGETS[env_id]
         for seed in args.seeds:
             specs.append(
                 RunSpec(
@@ -164,7 +185,7 @@ def main(argv: list[str] | None = None) -> None:
             )
     # Runs of an earlier call into the same folder (other envs or seeds) are kept, not overwritten.
     this_call = {(spec.env_id, spec.seed) for spec in specs}
-    kept = [r for r in read_earlier_results(args.out) if (r.env_id, r.seed) not in this_call]
+    kept = [r for r in earlier if (r.env_id, r.seed) not in this_call]
     new_path = os.path.join(args.out, "results_new.csv")
     rows = run_many(specs, args.workers, csv_path=new_path, initial_rows=kept)
     write_csv(rows, csv_path)

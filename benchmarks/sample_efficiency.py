@@ -15,7 +15,17 @@ import json
 import os
 import sys
 
-from sb3_psmpc.compare import EvalRow, RunSpec, plot, read_earlier_results, run_many, summarize, write_csv
+from sb3_psmpc.compare import (
+    EvalRow,
+    RunSpec,
+    check_sweep_settings,
+    plot,
+    read_earlier_results,
+    run_many,
+    summarize,
+    sweep_settings,
+    write_csv,
+)
 
 # env id: (budget in env steps, PSMPC target mean return over seeds, each seed meeting it)
 TARGETS = {
@@ -28,25 +38,7 @@ TARGETS = {
 
 def check_settings(parser: argparse.ArgumentParser, args: argparse.Namespace, previous: list[EvalRow]) -> None:
     """Write the sweep's settings into ``--out`` (``settings.json``), or refuse to go on with others than its runs'."""
-    settings = {
-        "overrides": args.overrides,
-        "n_eval_episodes": args.n_eval_episodes,
-        "eval_points": args.eval_points,
-        "budget": args.budget,  # None: each env's own
-    }
-    path = os.path.join(args.out, "settings.json")
-    if os.path.exists(path) and previous:  # a sweep that finished no run holds none to mix
-        with open(path) as file:
-            earlier = json.load(file)
-        differ = {key: (earlier.get(key), value) for key, value in settings.items() if earlier.get(key) != value}
-        if differ:
-            changes = ", ".join(f"{key}: {old!r} there, {new!r} here" for key, (old, new) in differ.items())
-            parser.error(f"{args.out} holds runs made with other settings ({changes}): pass another --out")
-    elif previous:
-        print(f"{args.out} holds runs from before settings.json was written: resuming them with these settings")
-    os.makedirs(args.out, exist_ok=True)
-    with open(path, "w") as file:
-        json.dump(settings, file, indent=1)
+    check_sweep_settings(parser, args.out, sweep_settings(args), previous)
 
 
 def main(argv: list[str] | None = None) -> None:

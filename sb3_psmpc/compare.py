@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import functools
 import json
 import os
 import time
@@ -43,6 +44,9 @@ __all__ = [
     "summarize",
     "write_csv",
     "read_csv",
+    "read_earlier_results",
+    "sweep_settings",
+    "check_sweep_settings",
     "plot",
     "main",
 ]
@@ -317,11 +321,28 @@ def run_many(
         every rewrite of ``csv_path``: a resumed sweep that is cut short again must not lose them
     """
     rows: list[EvalRow] = list(initial_rows)
+    failed: list[tuple[RunSpec, BaseException]] = []
 
-    def done(job_rows: list[EvalRow]) -> None:
+    def done(spec: RunSpec, get_rows: Callable[[], list[EvalRow]]) -> None:
+        # A failed job must not cost the others theirs: the pool runs every job anyway, and the rows of those
+        # finishing after a failure were dropped (a resumed sweep re-ran them). Failures are raised at the end.
+        try:
+            job_rows = get_rows()
+        except Exception as error:
+            failed.append((spec, error))
+            return
         rows.extend(job_rows)
         if csv_path:
             write_csv(rows, csv_path)
+
+    def finish() -> list[EvalRow]:
+        if failed:
+            names = "; ".join(
+                f"{spec.algo} {spec.env_id} seed {spec.seed}: {type(error).__name__}: {error}" for spec, error in failed
+            )
+            where = f" ({csv_path} holds the {len(rows) - len(initial_rows)} rows of those that finished)" if csv_path else ""
+            raise RuntimeError(f"{len(failed)} of {len(specs)} runs failed{where}: {names}") from failed[0][1]
+        return rows
 
     if ray_address is not None:
         try:
@@ -333,22 +354,53 @@ def run_many(
                 address=None if ray_address == "local" else ray_address, num_cpus=workers if ray_address == "local" else None
             )
         remote_run = ray.remote(num_cpus=1)(run_one)
-        pending = [remote_run.remote(spec) for spec in specs]
+        spec_of = {remote_run.remote(spec): spec for spec in specs}
+        pending = list(spec_of)
         while pending:
             finished, pending = ray.wait(pending, num_returns=1)
-            done(ray.get(finished[0]))
-        return rows
+            done(spec_of[finished[0]], functools.partial(ray.get, finished[0]))
+        return finish()
 
     if workers <= 1:
         for spec in specs:
-            done(run_one(spec))
-        return rows
+            done(spec, functools.partial(run_one, spec))
+        return finish()
     os.environ.setdefault("SB3_PSMPC_THREADS", "1")  # one core per worker
     with ProcessPoolExecutor(max_workers=workers) as pool:
-        futures = [pool.submit(run_one, spec) for spec in specs]
+        futures = {pool.submit(run_one, spec): spec for spec in specs}
         for future in as_completed(futures):
-            done(future.result())
-    return rows
+            done(futures[future], future.result)
+    return finish()
+
+
+def sweep_settings(args: argparse.Namespace) -> dict[str, Any]:
+    """The settings of a benchmark sweep that its runs' numbers depend on, as ``settings.json`` holds them."""
+    return {
+        "overrides": args.overrides,
+        "n_eval_episodes": args.n_eval_episodes,
+        "eval_points": args.eval_points,
+        "budget": args.budget,  # None: each env's own
+    }
+
+
+def check_sweep_settings(
+    parser: argparse.ArgumentParser, out: str, settings: dict[str, Any], previous: Sequence[EvalRow]
+) -> None:
+    """Write a sweep's settings into ``out`` (``settings.json``), or refuse (``parser.error``) to add runs made with
+    other settings to the runs ``out`` holds: a resumed sweep keeps them, and one summary would mix the two."""
+    path = os.path.join(out, "settings.json")
+    if os.path.exists(path) and previous:  # a sweep that finished no run holds none to mix
+        with open(path) as file:
+            earlier = json.load(file)
+        differ = {key: (earlier.get(key), value) for key, value in settings.items() if earlier.get(key) != value}
+        if differ:
+            changes = ", ".join(f"{key}: {old!r} there, {new!r} here" for key, (old, new) in differ.items())
+            parser.error(f"{out} holds runs made with other settings ({changes}): pass another --out")
+    elif previous:
+        print(f"{out} holds runs from before settings.json was written: resuming them with these settings")
+    os.makedirs(out, exist_ok=True)
+    with open(path, "w") as file:
+        json.dump(settings, file, indent=1)
 
 
 def write_csv(rows: Sequence[EvalRow], path: str, append: bool = False) -> None:

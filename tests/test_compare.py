@@ -384,3 +384,56 @@ def test_summarize_only_on_a_folder_without_results_says_so(tmp_path, monkeypatc
     with pytest.raises(SystemExit):
         sample_efficiency.main(["--summarize-only", "--out", str(tmp_path)])
     assert "holds no results.csv or results_new.csv rows to summarise" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_failed_run_does_not_lose_the_rows_of_the_others(tmp_path, workers: int) -> None:
+    # With a pool, the first failure left the `with` block, which still ran every other job to its end, and their
+    # rows were dropped: results.csv missed them and a resumed sweep ran them again.
+    specs = [
+        RunSpec("psmpc", "Pendulum-v1", 0, 40, 40, 1, {"horizn": 3}),  # a typo: fails at construction
+        RunSpec("sac", "Pendulum-v1", 1, 40, 40, 1, {"learning_starts": 10}),
+    ]
+    csv_path = tmp_path / "results_new.csv"
+    with pytest.raises(RuntimeError, match=r"1 of 2 runs failed .*psmpc Pendulum-v1 seed 0: TypeError.*horizn"):
+        run_many(specs, workers=workers, csv_path=str(csv_path))
+    assert [(row.algo, row.seed, row.timesteps) for row in read_csv(str(csv_path))] == [("sac", 1, 40)]
+
+
+def test_distill_refuses_bad_arguments_and_a_folder_of_runs_made_with_other_settings(tmp_path, monkeypatch, capsys) -> None:
+    # distill.py checked nothing: --eval-points 0 was a ZeroDivisionError, an env without a budget a KeyError,
+    # --budget 0 silently the env's budget; and a second call into the same --out kept the first call's runs
+    # (made with other overrides) in its summary, scored against a random baseline of another episode count.
+    import pathlib
+    import sys
+
+    import sb3_psmpc.compare as compare
+
+    monkeypatch.syspath_prepend(str(pathlib.Path(__file__).parent.parent / "benchmarks"))
+    import distill
+
+    def fake_run(spec: RunSpec) -> list:
+        return [
+            compare.EvalRow(algo, spec.env_id, spec.seed, spec.budget, 1.0, mean, 0.0)
+            for algo, mean in (("psmpc-actor/planner", -150.0), ("psmpc-actor", -160.0))
+        ]
+
+    monkeypatch.setattr(compare, "run_one", fake_run)
+    monkeypatch.setattr(distill, "latency", lambda path, env_id: (1e-4, 0.1))
+    monkeypatch.setattr(distill, "random_return", lambda env_id, episodes=10, seed=0: -1000.0)
+    common = ["--envs", "Pendulum-v1", "--workers", "1", "--budget", "400", "--out", str(tmp_path)]
+    for argv, message in (
+        ([*common, "--eval-points", "0"], "--eval-points must be >= 1, got 0"),
+        ([*common, "--budget", "0"], "--budget must be >= 1, got 0"),
+        (["--envs", "HalfCheetah-v5", "--out", str(tmp_path)], "no budget is known for ['HalfCheetah-v5']"),
+    ):
+        with pytest.raises(SystemExit):
+            distill.main(argv)
+        assert message in capsys.readouterr().err
+    distill.main([*common, "--seeds", "0", "--overrides", '{"cem_iterations": 6}'])
+    with pytest.raises(SystemExit):
+        distill.main([*common, "--seeds", "1"])
+    assert "holds runs made with other settings (overrides: {'cem_iterations': 6} there, {} here)" in capsys.readouterr().err
+    distill.main([*common, "--seeds", "1", "--overrides", '{"cem_iterations": 6}'])  # the same settings add seeds
+    assert sorted({row.seed for row in read_csv(str(tmp_path / "results.csv"))}) == [0, 1]
+    sys.modules.pop("distill", None)
