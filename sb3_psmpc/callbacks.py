@@ -52,6 +52,7 @@ class ActorEvalCallback(EvalCallback):
                 n_eval_episodes=self.n_eval_episodes,
                 deterministic=self.deterministic,
                 return_episode_rewards=True,
+                warn=self.warn,
             )
             return float(np.mean(returns))
 

@@ -503,11 +503,14 @@ class MPCPolicy(BasePolicy):
             else:
                 obs, members = block, np.random.randint(n_members, size=len(block))
             obs_t, members_t = th.as_tensor(obs, device=self.device), th.as_tensor(members, device=self.device)
-            if warm_start == "actor":
-                init_mean = self.actor_plan(obs_t, members_t)
-            else:
-                init_mean = self.planner.initial_mean(len(obs))
-            result = self.planner.plan(obs_t, init_mean, None, members_t)
+            with_actor = self.plan_with_actor and self.actor is not None
+            actor_sequence = self.actor_plan(obs_t, members_t) if warm_start == "actor" or with_actor else None
+            init_mean = self.planner.initial_mean(len(obs))
+            if actor_sequence is not None and warm_start == "actor":
+                init_mean = actor_sequence
+            # The labels are the acting planner's actions: with plan_with_actor it scores the actor's own sequence too.
+            proposals = actor_sequence[:, None] if with_actor and actor_sequence is not None else None
+            result = self.planner.plan(obs_t, init_mean, None, members_t, proposals=proposals)
             first = th.maximum(th.minimum(result.solution[:, 0], self.action_high), self.action_low)
             if relabel == "ensemble-mean":
                 first = first.reshape(len(block), n_members, -1).mean(dim=1)
@@ -731,7 +734,15 @@ class ActorPolicy(BasePolicy):
         """``log p(u | x)`` of env-scale actions ``u``, summed over action dims, shape ``(N,)``: the density of the
         Gaussian in actions rescaled to ``[-1, 1]``, so it differs from a density over env-scale actions by the
         constant ``sum(log((high - low) / 2))`` (the Eq. 7 NLL logged as ``train/actor_nll`` too; gradients agree)."""
-        return self._log_prob_of_inputs(self._inputs(obs), action)
+        return self._log_prob_of_inputs(self._inputs(obs), self._action_batch(action, len(obs), "action"))
+
+    def _action_batch(self, actions: Any, n: int, what: str) -> th.Tensor:
+        """``(n, act_dim)`` float32 actions; ``(n,)`` for a 1-D action space too, which would otherwise broadcast
+        against the ``(n, 1)`` means to ``(n, n)`` and fit every state to its batch's average label."""
+        act = th.as_tensor(actions, dtype=th.float32, device=self.device)
+        if act.shape == (n, self.action_dim) or (self.action_dim == 1 and act.shape == (n,)):
+            return act.reshape(n, self.action_dim)
+        raise ValueError(f"{what} must have shape ({n}, {self.action_dim}) for {n} states, got {tuple(act.shape)}")
 
     def _log_prob_of_inputs(self, inputs: th.Tensor, action: th.Tensor) -> th.Tensor:
         mean, log_std = self._mean_log_std_of_inputs(inputs)
@@ -810,6 +821,7 @@ class ActorPolicy(BasePolicy):
                 half_range.astype(np.float32),
                 (low + half_range).astype(np.float32),
             ]
+            self._numpy_low, self._numpy_high = low.astype(np.float32), high.astype(np.float32)
             self._numpy_tensors = [*self.parameters(), *self.buffers()]  # kept alive: their ids stay theirs
             self._numpy_cache_versions = key
         return self._numpy_cache
@@ -836,7 +848,8 @@ class ActorPolicy(BasePolicy):
             else:  # elu
                 hidden = np.where(hidden > 0, hidden, np.expm1(np.minimum(hidden, 0.0)))
         unit = np.tanh(hidden @ weights[-2] + weights[-1])  # in [-1, 1]: the torch path's clamp is a no-op here
-        action = unit * half_range + middle
+        # Clipped as SB3's predict clips: a saturated tanh (exactly +-1) lands a float32 step past low or high.
+        action = np.clip(unit * half_range + middle, self._numpy_low, self._numpy_high)
         return action[0] if observation.shape == self.observation_space.shape else action
 
     def _refit_normaliser(self, new_mean: th.Tensor, new_std: th.Tensor) -> None:
@@ -872,7 +885,7 @@ class ActorPolicy(BasePolicy):
         if len(states) != len(labels) or len(states) == 0:
             raise ValueError(f"fit() needs as many labels as states, and some: got {len(states)} and {len(labels)}")
         obs = th.as_tensor(states, dtype=th.float32, device=self.device)
-        act = th.as_tensor(labels, dtype=th.float32, device=self.device)
+        act = self._action_batch(labels, len(states), "labels")
         with th.no_grad():
             inputs = self._inputs(obs)
         std = inputs.std(dim=0) if len(inputs) > 1 else th.ones_like(inputs[0])

@@ -63,6 +63,37 @@ def test_a_warm_refit_starts_from_the_function_the_actor_computed(net_arch: list
         np.testing.assert_allclose(actor(th.as_tensor(probe)).numpy(), before, atol=1e-5)  # torch path
 
 
+def test_actor_fits_1d_labels_of_a_1d_action_and_refuses_other_shapes() -> None:
+    # (N,) labels of a 1-D action broadcast against the (N, 1) means to (N, N): every state was fitted to its
+    # batch's average label, and the actor came out nearly constant, without an error.
+    th.manual_seed(0)
+    space = spaces.Box(-1.0, 1.0, (1,), np.float32)
+    states = np.random.default_rng(0).uniform(-1, 1, (256, 1)).astype(np.float32)
+    labels = 0.8 * states
+    actor = ActorPolicy(space, space, net_arch=[16, 16])
+    actor.fit(states, labels.ravel(), epochs=100, batch_size=64)
+    assert np.abs(actor.predict(states, deterministic=True)[0] - labels).mean() < 0.05
+    log_prob = actor.log_prob(th.as_tensor(states[:5]), th.as_tensor(labels[:5].ravel()))
+    th.testing.assert_close(log_prob, actor.log_prob(th.as_tensor(states[:5]), th.as_tensor(labels[:5])))
+    with pytest.raises(ValueError, match=r"labels must have shape \(256, 1\) for 256 states, got \(256, 2\)"):
+        actor.fit(states, np.hstack([labels, labels]))
+
+
+def test_the_actors_numpy_path_stays_inside_asymmetric_bounds_when_saturated() -> None:
+    # unit * half_range + middle with tanh at exactly +-1 landed a float32 step past low or high (SB3 clips).
+    rng = np.random.default_rng(0)
+    for trial in range(200):
+        low = np.float32(rng.uniform(-3, 3))
+        high = np.float32(low + rng.uniform(0.01, 5))
+        space = spaces.Box(np.array([low]), np.array([high]), dtype=np.float32)
+        actor = ActorPolicy(spaces.Box(-1, 1, (2,), np.float32), space, net_arch=[4])
+        with th.no_grad():
+            actor.head.weight.zero_()
+            actor.head.bias[0] = 50.0 if trial % 2 == 0 else -50.0
+        action = actor.predict(np.zeros(2, np.float32), deterministic=True)[0]
+        assert space.contains(action), (low, high, action)
+
+
 def test_actor_saves_and_loads_alone(tmp_path) -> None:
     actor = ActorPolicy(OBS, ACT, net_arch=[16])
     states = np.random.default_rng(1).uniform(-2, 2, size=(200, 3)).astype(np.float32)
@@ -363,6 +394,9 @@ def test_plan_with_actor_adds_the_actors_plan_to_every_plan(distilled, monkeypat
     monkeypatch.setattr(policy, "plan_with_actor", True)
     with_actor, _ = policy.plan(obs, deterministic=True)
     np.testing.assert_allclose(with_actor, expected, atol=1e-5)
+    # The relabelling plans too ("every plan"): they labelled with a planner that did not score the actor.
+    for relabel in ("member", "ensemble-mean"):
+        np.testing.assert_allclose(policy.label_states(obs, relabel), expected, atol=1e-5)
 
 
 def test_plan_with_actor_needs_an_actor_and_survives_save_and_load(tiny_kwargs, tmp_path) -> None:
@@ -443,6 +477,17 @@ def test_actor_eval_callback_logs_actor_return(tmp_path) -> None:
     model.learn(420, callback=callback)
     assert [steps for steps, _ in callback.actor_results] == [210, 420]
     assert all(np.isfinite(mean) for _, mean in callback.actor_results)
+    # warn=False silences the Monitor warning of the actor's evaluation too, as SB3's own evaluation.
+    import warnings
+
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    no_monitor = DummyVecEnv([lambda: gym.make("Pendulum-v1")])
+    quiet = ActorEvalCallback(no_monitor, n_eval_episodes=1, eval_freq=60, verbose=0, warn=False)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        model.learn(60, callback=quiet, reset_num_timesteps=False)
+    assert quiet.actor_results and not [w for w in caught if "Monitor" in str(w.message)]
 
 
 def test_actor_eval_callback_evaluates_the_actor_of_another_algorithm() -> None:
