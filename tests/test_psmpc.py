@@ -315,18 +315,24 @@ def test_an_episode_cut_by_a_new_learns_reset_counts_towards_the_next_refit(tiny
     assert model._n_updates == updates + 1
 
 
+def record_refit_steps(model: PSMPC) -> list[int]:
+    """The env steps at which ``model`` refits from now on, appended as they come."""
+    steps: list[int] = []
+    train = model.train
+
+    def recording_train() -> None:
+        steps.append(model.num_timesteps)
+        train()
+
+    model.train = recording_train  # type: ignore[method-assign]
+    return steps
+
+
 def test_with_two_envs_a_refit_comes_after_each_envs_mpc_and_actor_episodes(tiny_kwargs) -> None:
     kwargs = {**tiny_kwargs, "distill": True, "actor_epochs": 2, "label_states_per_iter": 10, "relabel": "member"}
     env = make_vec_env(lambda: gym.make("Pendulum-v1", max_episode_steps=50), n_envs=2, seed=0)
     model = PSMPC("MlpPolicy", env, seed=0, **kwargs)
-    fits: list[int] = []
-    train = model.train
-
-    def recording_train() -> None:
-        fits.append(model.num_timesteps)
-        train()
-
-    model.train = recording_train  # type: ignore[method-assign]
+    fits = record_refit_steps(model)
     model.learn(420)  # 2 envs of 50-step episodes: MPC from step 25 of each, the actor's from 50, MPC from 100, ...
     assert fits == [50, 200, 400]  # [50, 100, 200, 300, 400]: a refit between each env's MPC and actor episodes
 
@@ -338,14 +344,7 @@ def test_with_envs_of_unequal_episodes_every_finished_episode_counts_towards_a_r
 
     env = DummyVecEnv([lambda: PointEnv(max_steps=10), lambda: PointEnv(max_steps=15)])
     model = PSMPC("MlpPolicy", env, seed=0, reward_fn=point_reward, **{**tiny_kwargs, "learning_starts": 2})
-    fits: list[int] = []
-    train = model.train
-
-    def recording_train() -> None:
-        fits.append(model.num_timesteps)
-        train()
-
-    model.train = recording_train  # type: ignore[method-assign]
+    fits = record_refit_steps(model)
     model.learn(2 * 300)  # 300 steps of each env: 30 + 20 episodes, after a first fit at the first step
     assert fits[0] == 2 and model._episode_num == 50
     assert len(fits) - 1 == 50 // model._episodes_per_iteration == 25
