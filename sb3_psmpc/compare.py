@@ -16,7 +16,9 @@ import csv
 import functools
 import json
 import os
+import sys
 import time
+import traceback
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
@@ -330,6 +332,9 @@ def run_many(
             job_rows = get_rows()
         except Exception as error:
             failed.append((spec, error))
+            # Said now, with its traceback: the sweep goes on for hours, and the final error chains the first only.
+            print(f"run failed: {spec.algo} {spec.env_id} seed {spec.seed}:", file=sys.stderr)
+            traceback.print_exception(error, file=sys.stderr)
             return
         rows.extend(job_rows)
         if csv_path:
@@ -340,7 +345,8 @@ def run_many(
             names = "; ".join(
                 f"{spec.algo} {spec.env_id} seed {spec.seed}: {type(error).__name__}: {error}" for spec, error in failed
             )
-            where = f" ({csv_path} holds the {len(rows) - len(initial_rows)} rows of those that finished)" if csv_path else ""
+            finished = len(rows) - len(initial_rows)
+            where = f" ({csv_path} holds the {finished} rows of those that finished)" if csv_path and finished else ""
             raise RuntimeError(f"{len(failed)} of {len(specs)} runs failed{where}: {names}") from failed[0][1]
         return rows
 

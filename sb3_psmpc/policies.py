@@ -734,6 +734,8 @@ class ActorPolicy(BasePolicy):
         """``log p(u | x)`` of env-scale actions ``u``, summed over action dims, shape ``(N,)``: the density of the
         Gaussian in actions rescaled to ``[-1, 1]``, so it differs from a density over env-scale actions by the
         constant ``sum(log((high - low) / 2))`` (the Eq. 7 NLL logged as ``train/actor_nll`` too; gradients agree)."""
+        if obs.ndim == 1:  # one observation, as forward takes it
+            return self._log_prob_of_inputs(self._inputs(obs[None]), self._action_batch(action, 1, "action"))[0]
         return self._log_prob_of_inputs(self._inputs(obs), self._action_batch(action, len(obs), "action"))
 
     def _action_batch(self, actions: Any, n: int, what: str) -> th.Tensor:

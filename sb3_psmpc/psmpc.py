@@ -464,7 +464,8 @@ class PSMPC(BaseAlgorithm):
             raise ValueError(
                 "reward_fn was given, but this model learns its reward (learn_reward=True; a loaded model keeps the "
                 "choice it was trained with, so its weights fit) and plans with the learned one, not with reward_fn. "
-                "Pass one or the other: to plan with reward_fn, make a new model with it (learn_reward unset or False)"
+                "Pass one or the other: to plan with reward_fn, make a new model with it (learn_reward unset or False); "
+                "to load such a model as it planned, custom_objects={'reward_fn': None}"
             )
         if not learn_reward and reward_fn is None:
             none_known = (
@@ -510,7 +511,14 @@ class PSMPC(BaseAlgorithm):
         n = 4
         # A generator of its own: sampling the spaces would move the random phase's actions for this seed.
         rng = np.random.default_rng(0)
-        obs_np = rng.standard_normal((n, *self.observation_space.shape))
+        # Inside the space's finite bounds (arccos of Pendulum's cos is finite there), standard normal where unbounded.
+        low, high = np.asarray(self.observation_space.low), np.asarray(self.observation_space.high)
+        bounded = np.isfinite(low) & np.isfinite(high)
+        obs_np = np.where(
+            bounded,
+            rng.uniform(np.where(bounded, low, 0.0), np.where(bounded, high, 1.0), (n, *self.observation_space.shape)),
+            rng.standard_normal((n, *self.observation_space.shape)),
+        )
         act_np = rng.uniform(self.action_space.low, self.action_space.high, (n, *self.action_space.shape))
         obs = th.as_tensor(obs_np, dtype=th.float32, device=self.device)
         act = th.as_tensor(act_np, dtype=th.float32, device=self.device)
@@ -521,11 +529,14 @@ class PSMPC(BaseAlgorithm):
                 f"{what} must return a torch tensor of shape (batch,), one value per transition: for obs of shape "
                 f"({n}, {obs.shape[1]}) and actions ({n}, {act.shape[1]}) it returned {shape}, expected ({n},)"
             )
-        if out.is_floating_point() and not bool(th.isfinite(out).all()):
-            # The planner scores a non-finite return as the worst one: all candidates would tie, without a word.
-            raise ValueError(
-                f"{what} returned NaN or inf on sample transitions (standard-normal observations, uniform actions): "
-                f"{out.tolist()}; it must give a finite value for every transition the model may predict"
+        if out.is_floating_point() and not bool(th.isfinite(out).any()):
+            # The planner scores a non-finite return as the worst one: with every value so, all candidates tie. A
+            # warning, not an error: a model saved with such a function must still load.
+            warnings.warn(
+                f"{what} returned NaN or inf on every sample transition (observations inside the space's bounds, "
+                f"uniform actions): {out.tolist()}. The planner scores a non-finite return as the worst, so it cannot "
+                "tell candidates apart where the function gives no finite value",
+                stacklevel=3,
             )
 
     def _check_settings(self) -> None:
@@ -685,8 +696,7 @@ class PSMPC(BaseAlgorithm):
         env_was_reset = self._last_obs is not obs_before  # by _setup_learn
         callback.on_training_start(locals(), globals())
         assert self.env is not None
-        if self._plan_state is None or len(self._plan_state[0]) != self.env.num_envs:
-            self._plan_state = self.policy.initial_state(self.env.num_envs)
+        self._plan_state = self._plan_state_for(self.env.num_envs)
         self._fit_schedule_to(self.env.num_envs)
         if env_was_reset:
             # The episode stored last was cut by that reset: mark its end, or recent_episodes (the final
@@ -745,6 +755,11 @@ class PSMPC(BaseAlgorithm):
             actor_fits = self._actor_fits
             if self.final_relabel_states > 0:
                 self.relabel_with_final_planner(self.final_relabel_states, fresh=self.final_fresh_actor)
+                if self.label_max_age is not None:
+                    # One learn of the whole budget fits on its final labels no more; a continued run's next fit must
+                    # not either (they would join that iteration's labels while young). Unset, D' keeps every label.
+                    chunks = self.replay_buffer.label_chunks
+                    chunks[-1] = chunks[-1]._replace(made_at=actor_fits - self.label_max_age)
             else:
                 self.refit_actor("kept", fresh=True)
             self._actor_fits = actor_fits
@@ -754,6 +769,20 @@ class PSMPC(BaseAlgorithm):
             self._dump_due = False
         callback.on_training_end()
         return self
+
+    def _plan_state_for(self, n_envs: int) -> PlanState:
+        """The saved or running plan state, if it fits the planner; else a fresh one (the Thompson members kept).
+
+        A state saved under other planner settings (``load(path, horizon=3, force_reset=False)``, another optimizer
+        or ``num_elites``) has plans or kept elites of other shapes: planned from, it crashed or silently planned
+        with the old horizon."""
+        fresh = self.policy.initial_state(n_envs)
+        state = self._plan_state
+        if state is None or len(state[0]) != n_envs:
+            return fresh
+        if any(np.shape(part) != np.shape(part_fresh) for part, part_fresh in zip(state, fresh)):
+            return fresh[0], np.asarray(state[1]).copy(), fresh[2]
+        return state
 
     def _can_fit(self) -> bool:
         # A fitted model plans; an unfitted one needs a few transitions first, whatever learning_starts says.
@@ -1426,6 +1455,15 @@ class PSMPC(BaseAlgorithm):
         if rewind is not None:
             cast(io.IOBase, path).seek(rewind)
         act_with = kwargs.pop("act_with", None)  # a property: SB3 would write it into __dict__, unread
+        given_reward_fn = "reward_fn" in (custom_objects or {}) or "reward_fn" in kwargs
+        if (data or {}).get("learn_reward") and (data or {}).get("reward_fn") is not None and not given_reward_fn:
+            # Saved by a version that took both: the planner used the learned reward and never called the function.
+            warnings.warn(
+                f"{path!r} holds a reward_fn and a learned reward (learn_reward=True): the model planned with the "
+                "learned one, as it does now; the unused reward_fn is dropped",
+                stacklevel=2,
+            )
+            custom_objects = {**(custom_objects or {}), "reward_fn": None}
         if "_changed_reward_kwargs" not in (data or {}):
             kwargs.setdefault("_changed_reward_kwargs", {})  # saved before it was: plan with the reward trained with
         model = super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)

@@ -93,8 +93,17 @@ def test_reward_fn_wrong_shape(tiny_kwargs) -> None:
     def log_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
         return th.log(-next_obs[:, 0].abs())  # NaN everywhere: the planner scored every candidate alike, silently
 
-    with pytest.raises(ValueError, match="reward_fn returned NaN or inf on sample transitions"):
+    with pytest.warns(UserWarning, match="reward_fn returned NaN or inf on every sample transition"):
         PSMPC("MlpPolicy", PointEnv(), reward_fn=log_reward, **tiny_kwargs)
+
+    def angle_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+        return -(th.arccos(next_obs[:, 0]) ** 2)  # finite on every Pendulum state (cos in [-1, 1])
+
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # probed inside the space's bounds: no warning
+        PSMPC("MlpPolicy", "Pendulum-v1", reward_fn=angle_reward, **tiny_kwargs)
 
 
 def test_fit_filter_of_the_wrong_shape_or_unknown_name(tiny_kwargs) -> None:
@@ -638,6 +647,11 @@ def test_a_reward_fn_given_to_a_model_that_learns_its_reward_is_refused(tiny_kwa
     with pytest.raises(ValueError, match="reward_fn was given, but this model learns its reward"):
         PSMPC.load(tmp_path / "learned.zip", custom_objects={"reward_fn": point_reward})
     assert PSMPC.load(tmp_path / "learned.zip").policy.learn_reward  # the file itself loads
+    # A file of the version that took both (it planned with the learned reward) loads as it planned, with a word.
+    both = _with_reward_fn_reference(tmp_path / "learned.zip", tmp_path / "both.zip", "conftest", "point_reward")
+    with pytest.warns(UserWarning, match="the unused reward_fn is dropped"):
+        loaded = PSMPC.load(both)
+    assert loaded.reward_fn is None and loaded.policy.learn_reward
 
 
 class InfoReadingGoalEnv(gym.Env):

@@ -387,7 +387,7 @@ def test_summarize_only_on_a_folder_without_results_says_so(tmp_path, monkeypatc
 
 
 @pytest.mark.parametrize("workers", [1, 2])
-def test_a_failed_run_does_not_lose_the_rows_of_the_others(tmp_path, workers: int) -> None:
+def test_a_failed_run_does_not_lose_the_rows_of_the_others(tmp_path, capsys, workers: int) -> None:
     # With a pool, the first failure left the `with` block, which still ran every other job to its end, and their
     # rows were dropped: results.csv missed them and a resumed sweep ran them again.
     specs = [
@@ -398,6 +398,8 @@ def test_a_failed_run_does_not_lose_the_rows_of_the_others(tmp_path, workers: in
     with pytest.raises(RuntimeError, match=r"1 of 2 runs failed .*psmpc Pendulum-v1 seed 0: TypeError.*horizn"):
         run_many(specs, workers=workers, csv_path=str(csv_path))
     assert [(row.algo, row.seed, row.timesteps) for row in read_csv(str(csv_path))] == [("sac", 1, 40)]
+    err = capsys.readouterr().err  # said as it happened, with its traceback, not only at the sweep's end
+    assert "run failed: psmpc Pendulum-v1 seed 0" in err and "Traceback" in err
 
 
 def test_distill_refuses_bad_arguments_and_a_folder_of_runs_made_with_other_settings(tmp_path, monkeypatch, capsys) -> None:

@@ -172,8 +172,12 @@ def test_lqr_gain_is_the_same_for_a_scaled_cost_and_an_output_weighted_psd_q(
         c = 30.0 * rng.normal(size=(2, 4))
         k, p = dlqr(a, b, c.T @ c, np.eye(2), method=method)
         assert np.abs(np.linalg.eigvals(a - b @ k)).max() < 1.0
-    with pytest.raises(ValueError, match="smallest eigenvalue is -0.001"):
-        dlqr(a, b, np.diag([1.0, 1.0, 1.0, -1e-3]), np.eye(2), method=method)  # a truly indefinite Q is still refused
+    indefinite = np.diag([1.0, 1.0, 1.0, -1e-3])
+    for scale in (1.0, 1e-12):  # a truly indefinite or asymmetric Q is refused at any scale, as the gain is the same
+        with pytest.raises(ValueError, match=r"smallest eigenvalue is -(0.001|1e-15)\)"):
+            dlqr(a, b, scale * indefinite, scale * np.eye(2), method=method)
+        with pytest.raises(ValueError, match="it is not symmetric"):
+            dlqr(a, b, scale * (q + np.eye(4, k=1)), scale * r, method=method)
 
 
 def test_lqr_rejects_bad_problems() -> None:

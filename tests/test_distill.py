@@ -77,6 +77,8 @@ def test_actor_fits_1d_labels_of_a_1d_action_and_refuses_other_shapes() -> None:
     th.testing.assert_close(log_prob, actor.log_prob(th.as_tensor(states[:5]), th.as_tensor(labels[:5])))
     with pytest.raises(ValueError, match=r"labels must have shape \(256, 1\) for 256 states, got \(256, 2\)"):
         actor.fit(states, np.hstack([labels, labels]))
+    one = actor.log_prob(th.as_tensor(states[0]), th.as_tensor(labels[0]))  # one observation, as forward takes it
+    assert one.shape == () and th.isclose(one, log_prob[0])
 
 
 def test_the_actors_numpy_path_stays_inside_asymmetric_bounds_when_saturated() -> None:
@@ -817,6 +819,43 @@ def test_a_final_fresh_actor_run_in_two_learn_calls_ages_labels_as_one_call_and_
     steps = [d["time/total_timesteps"] for d in whole]
     assert len(steps) == len(set(steps)) and "train/actor_final_nll" in whole[-1] and steps[-1] == 120
     assert run([60], log_interval=None) == []
+
+
+def test_a_continued_learn_does_not_fit_on_the_last_calls_final_labels(tiny_kwargs) -> None:
+    # Off the label clock, the final relabelling's chunk stayed young: the next learn's first fit took it with its
+    # iteration's labels (label_max_age=1), which one learn of the whole budget never does.
+    from conftest import PointEnv, point_reward
+
+    def fits_of(chunks_per_call: list[int]) -> list[tuple[int, list[tuple[bool, int]]]]:
+        model = PSMPC(
+            "MlpPolicy",
+            PointEnv(max_steps=20),
+            seed=0,
+            reward_fn=point_reward,
+            distill=True,
+            relabel="executed",
+            label_max_age=1,
+            final_relabel_states=30,
+            actor_epochs=1,
+            **{**tiny_kwargs, "learning_starts": 20},
+        )
+        seen: list[tuple[int, list[tuple[bool, int]]]] = []
+        fit_on = model._fit_actor_on
+
+        def recording(chunks):  # type: ignore[no-untyped-def]
+            seen.append((model.num_timesteps, [(chunk.final, len(chunk.states)) for chunk in chunks]))
+            return fit_on(chunks)
+
+        model._fit_actor_on = recording  # type: ignore[method-assign]
+        for i, steps in enumerate(chunks_per_call):
+            model.learn(steps, reset_num_timesteps=i == 0)
+        return seen
+
+    def algorithm2_fits(fits: list[tuple[int, list[tuple[bool, int]]]]) -> list[tuple[int, list[tuple[bool, int]]]]:
+        return [(step, chunks) for step, chunks in fits if chunks != [(True, 30)]]  # not the final fits themselves
+
+    whole, continued = algorithm2_fits(fits_of([200])), algorithm2_fits(fits_of([100, 100]))
+    assert continued == whole and len(whole) >= 3
 
 
 def test_the_benchmarks_refit_again_starts_each_refit_from_the_actor_before_the_relabelling(tiny_kwargs, monkeypatch) -> None:

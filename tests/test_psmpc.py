@@ -771,6 +771,12 @@ def test_a_load_that_goes_on_with_the_episode_keeps_its_thompson_member_and_plan
         loaded.learn(1, reset_num_timesteps=False)
         members.append(int(loaded._plan_state[1][0]))
     assert members == [member] * 4
+    # Loaded with other planner settings, the saved plans and kept elites have other shapes: planned from, they
+    # crashed at the episode's end (horizon) or the first plan (iCEM's elites); the member is still the episode's.
+    for settings in ({"horizon": 3}, {"optimizer": "icem"}):
+        other = PSMPC.load(tmp_path / "mid_episode.zip", env=env, force_reset=False, seed=0, **settings)
+        other.learn(200, reset_num_timesteps=False)  # past the episode's end at step 400
+        assert other._plan_state is not None and other._plan_state[0].shape[1] == other.policy.planner.horizon
     reset = PSMPC.load(tmp_path / "mid_episode.zip", env=env, seed=0)  # force_reset: a new episode, a new draw
     reset.learn(1, reset_num_timesteps=False)
     assert reset._plan_state is not None and int(reset._plan_state[1][0]) >= 0

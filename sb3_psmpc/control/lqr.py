@@ -34,20 +34,25 @@ def _check(
     n, m = b_arr.shape
     if a_arr.shape != (n, n) or q_arr.shape != (n, n) or r_arr.shape != (m, m):
         raise ValueError(f"inconsistent shapes: A {a_arr.shape}, B {b_arr.shape}, Q {q_arr.shape}, R {r_arr.shape}")
-    if not np.allclose(q_arr, q_arr.T):
-        raise ValueError("Q must be symmetric positive semi-definite")
+    # Both tests relative to Q's size, as the Riccati stop is: (c Q, c R) is the same problem at any scale c, and the
+    # zero eigenvalues of a Q = C^T C of entries ~30 come out near -1e-12 in round-off.
+    if not _symmetric(q_arr):
+        raise ValueError("Q must be symmetric positive semi-definite (it is not symmetric)")
     q_arr = 0.5 * (q_arr + q_arr.T)
     eigenvalues = np.linalg.eigvalsh(q_arr)
-    # Relative to Q's size: the zero eigenvalues of a Q = C^T C of entries ~30 come out near -1e-12 in round-off.
-    if eigenvalues.min() < -1e-10 * max(1.0, float(np.abs(eigenvalues).max())):
+    if eigenvalues.min() < -1e-10 * float(np.abs(eigenvalues).max()):
         raise ValueError(f"Q must be symmetric positive semi-definite (its smallest eigenvalue is {eigenvalues.min():.3g})")
     try:
         np.linalg.cholesky(r_arr)
     except np.linalg.LinAlgError as exc:
         raise ValueError("R must be symmetric positive definite") from exc
-    if not np.allclose(r_arr, r_arr.T):
+    if not _symmetric(r_arr):
         raise ValueError("R must be symmetric positive definite")
     return a_arr, b_arr, q_arr, r_arr
+
+
+def _symmetric(matrix: NDArray[np.float64]) -> bool:
+    return float(np.abs(matrix - matrix.T).max()) <= 1e-8 * float(np.abs(matrix).max())
 
 
 def _diverged(p: NDArray[np.float64]) -> bool:
