@@ -357,6 +357,11 @@ class MPCPolicy(BasePolicy):
         elites = np.repeat(mean[:, None], self.planner.optimizer.kept_count, axis=1).astype(np.float32)
         return mean, members, elites
 
+    def state_fits(self, state: PlanState) -> bool:
+        """Whether a plan state has the shapes this planner's own (:meth:`initial_state`) has, for its envs."""
+        fresh = self.initial_state(len(state[0]))
+        return all(np.shape(part) == np.shape(own) for part, own in zip(state, fresh))
+
     def _reset_where(self, state: PlanState, episode_start: np.ndarray | None) -> PlanState:
         mean, members, elites = (np.array(s, copy=True) for s in state)
         if episode_start is None:
@@ -393,6 +398,13 @@ class MPCPolicy(BasePolicy):
             state = self.initial_state(n_envs)
         if len(state[0]) != n_envs:
             raise ValueError(f"The plan state is for {len(state[0])} envs but {n_envs} observations were given")
+        if not self.state_fits(state):
+            # Planned from, another planner's plans set the horizon (the optimizers read it from their shape).
+            raise ValueError(
+                f"The plan state (plans {np.shape(state[0])}, kept elites {np.shape(state[2])}) was made by another "
+                f"planner: this one plans horizon {self.planner.horizon} with {self.planner.optimizer.kept_count} kept "
+                "elites. Pass state=None (or episode_start=True) to start afresh"
+            )
         if episode_start is not None and np.size(episode_start) != n_envs:
             # Checked here, before the deterministic split into rows would slice it without a word.
             raise ValueError(f"episode_start has {np.size(episode_start)} entries but {n_envs} observations were given")
@@ -734,8 +746,13 @@ class ActorPolicy(BasePolicy):
         """``log p(u | x)`` of env-scale actions ``u``, summed over action dims, shape ``(N,)``: the density of the
         Gaussian in actions rescaled to ``[-1, 1]``, so it differs from a density over env-scale actions by the
         constant ``sum(log((high - low) / 2))`` (the Eq. 7 NLL logged as ``train/actor_nll`` too; gradients agree)."""
-        if obs.ndim == 1:  # one observation, as forward takes it
-            return self._log_prob_of_inputs(self._inputs(obs[None]), self._action_batch(action, 1, "action"))[0]
+        if tuple(obs.shape) == (self.obs_dim,) and self.obs_dim > 1:  # one observation, as forward takes it
+            one_action = th.as_tensor(action, dtype=th.float32, device=self.device).reshape(1, -1)
+            return self._log_prob_of_inputs(self._inputs(obs[None]), self._action_batch(one_action, 1, "action"))[0]
+        if obs.ndim != 2:
+            raise ValueError(
+                f"log_prob takes (N, {self.obs_dim}) observations (or one of shape ({self.obs_dim},)), got {tuple(obs.shape)}"
+            )
         return self._log_prob_of_inputs(self._inputs(obs), self._action_batch(action, len(obs), "action"))
 
     def _action_batch(self, actions: Any, n: int, what: str) -> th.Tensor:

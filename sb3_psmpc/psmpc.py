@@ -77,6 +77,8 @@ def _is_count(value: Any, least: int) -> bool:
     return not isinstance(value, bool) and isinstance(value, (int, np.integer)) and bool(value >= least)
 
 
+# Observation bounds up to this size are sampled by the reward_fn probe; wider ones count as unbounded.
+_PROBE_BOUND = 1e6
 _GOAL_VEC_ENV = "Pass a GoalEnv (Dict observations) as a gymnasium.Env, not a VecEnv, so PSMPC can flatten it"
 # SB3's load warns with this for each saved object it could not unpickle (and goes on without it).
 _UNRESTORED_PREFIX = "Could not deserialize object "
@@ -511,9 +513,10 @@ class PSMPC(BaseAlgorithm):
         n = 4
         # A generator of its own: sampling the spaces would move the random phase's actions for this seed.
         rng = np.random.default_rng(0)
-        # Inside the space's finite bounds (arccos of Pendulum's cos is finite there), standard normal where unbounded.
+        # Inside the space's bounds (arccos of Pendulum's cos is finite there), standard normal where a dim is unbounded
+        # or bounded only nominally (+-1e30, float32 max: a quadratic cost of such states overflows).
         low, high = np.asarray(self.observation_space.low), np.asarray(self.observation_space.high)
-        bounded = np.isfinite(low) & np.isfinite(high)
+        bounded = (np.abs(low) <= _PROBE_BOUND) & (np.abs(high) <= _PROBE_BOUND)
         obs_np = np.where(
             bounded,
             rng.uniform(np.where(bounded, low, 0.0), np.where(bounded, high, 1.0), (n, *self.observation_space.shape)),
@@ -533,10 +536,11 @@ class PSMPC(BaseAlgorithm):
             # The planner scores a non-finite return as the worst one: with every value so, all candidates tie. A
             # warning, not an error: a model saved with such a function must still load.
             warnings.warn(
-                f"{what} returned NaN or inf on every sample transition (observations inside the space's bounds, "
-                f"uniform actions): {out.tolist()}. The planner scores a non-finite return as the worst, so it cannot "
-                "tell candidates apart where the function gives no finite value",
-                stacklevel=3,
+                f"{what} returned NaN or inf on every sample transition (observations inside the space's bounds, or "
+                f"standard normal where they are wide; uniform actions): {out.tolist()}. The planner scores a "
+                "non-finite return as the worst, so it cannot tell candidates apart where the function gives no "
+                "finite value",
+                stacklevel=2,
             )
 
     def _check_settings(self) -> None:
@@ -780,7 +784,7 @@ class PSMPC(BaseAlgorithm):
         state = self._plan_state
         if state is None or len(state[0]) != n_envs:
             return fresh
-        if any(np.shape(part) != np.shape(part_fresh) for part, part_fresh in zip(state, fresh)):
+        if not self.policy.state_fits(state):
             return fresh[0], np.asarray(state[1]).copy(), fresh[2]
         return state
 
@@ -1099,7 +1103,8 @@ class PSMPC(BaseAlgorithm):
         The states are the last ``max_states`` of D (whole episodes from the newest back: the planner's and the
         actor's), each episode walked in time order by :meth:`MPCPolicy.label_episodes`, so that a label is the
         action of a warm-started plan in mid-episode. The labels join D' as one chunk (a later ``learn`` keeps
-        them). The refit uses them alone (``fit_on="final"``: the older chunks hold the actions of earlier models'
+        them; those of ``learn``'s own final relabelling age out at its next fit when ``label_max_age`` is set).
+        The refit uses them alone (``fit_on="final"``: the older chunks hold the actions of earlier models'
         planners) or together with every older label D' keeps (``"kept"``), as :meth:`refit_actor` says.
 
         :param max_states: states to label at most
@@ -1412,7 +1417,8 @@ class PSMPC(BaseAlgorithm):
                     f"Could not load a {cls.__name__} model from {path!r}: it refers to module {error.name!r}, which "
                     f"cannot be imported here ({error}). Make that module importable (the one defining the model's "
                     "reward_fn, termination_fn or another function it was given), or pass the objects that use it to "
-                    "load: custom_objects={'reward_fn': ..., ...}"
+                    "load: custom_objects={'reward_fn': ..., ...} (None for one the model never called, as a reward_fn "
+                    "saved with a learned reward by an older version)"
                 ) from error
             except (zipfile.BadZipFile, EOFError, RuntimeError, KeyError, ValueError, OSError) as error:
                 cls._refuse_a_policy_file(path, rewind)

@@ -101,9 +101,15 @@ def test_reward_fn_wrong_shape(tiny_kwargs) -> None:
 
     import warnings
 
+    def quadratic(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+        return -(next_obs**2).sum(dim=1)
+
+    nominal = PointEnv()  # "unbounded" written as huge finite bounds: sampled there, a quadratic cost overflowed
+    nominal.observation_space = spaces.Box(-np.finfo(np.float64).max, np.finfo(np.float64).max, (2,), np.float64)
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # probed inside the space's bounds: no warning
         PSMPC("MlpPolicy", "Pendulum-v1", reward_fn=angle_reward, **tiny_kwargs)
+        PSMPC("MlpPolicy", nominal, reward_fn=quadratic, **tiny_kwargs)
 
 
 def test_fit_filter_of_the_wrong_shape_or_unknown_name(tiny_kwargs) -> None:

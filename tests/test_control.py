@@ -178,6 +178,10 @@ def test_lqr_gain_is_the_same_for_a_scaled_cost_and_an_output_weighted_psd_q(
             dlqr(a, b, scale * indefinite, scale * np.eye(2), method=method)
         with pytest.raises(ValueError, match="it is not symmetric"):
             dlqr(a, b, scale * (q + np.eye(4, k=1)), scale * r, method=method)
+    m = rng.normal(size=(4, 4)).astype(np.float32)  # built in float32: symmetric to its round-off (~4e-8), accepted
+    dlqr(a, b, m @ np.diag([1.0, 2.0, 3.0, 4.0]).astype(np.float32) @ m.T, r, method=method)
+    with pytest.raises(ValueError, match="Q holds NaN or inf"):
+        dlqr(a, b, np.full((4, 4), np.nan), r, method=method)
 
 
 def test_lqr_rejects_bad_problems() -> None:

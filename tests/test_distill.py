@@ -77,8 +77,9 @@ def test_actor_fits_1d_labels_of_a_1d_action_and_refuses_other_shapes() -> None:
     th.testing.assert_close(log_prob, actor.log_prob(th.as_tensor(states[:5]), th.as_tensor(labels[:5])))
     with pytest.raises(ValueError, match=r"labels must have shape \(256, 1\) for 256 states, got \(256, 2\)"):
         actor.fit(states, np.hstack([labels, labels]))
-    one = actor.log_prob(th.as_tensor(states[0]), th.as_tensor(labels[0]))  # one observation, as forward takes it
-    assert one.shape == () and th.isclose(one, log_prob[0])
+    two = ActorPolicy(OBS, ACT, net_arch=[8])  # one observation and its action, as forward takes and gives them
+    obs, action = th.zeros(3), th.tensor([0.5, -0.5])
+    th.testing.assert_close(two.log_prob(obs, action), two.log_prob(obs[None], action[None])[0])
 
 
 def test_the_actors_numpy_path_stays_inside_asymmetric_bounds_when_saturated() -> None:

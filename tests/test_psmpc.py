@@ -777,6 +777,9 @@ def test_a_load_that_goes_on_with_the_episode_keeps_its_thompson_member_and_plan
         other = PSMPC.load(tmp_path / "mid_episode.zip", env=env, force_reset=False, seed=0, **settings)
         other.learn(200, reset_num_timesteps=False)  # past the episode's end at step 400
         assert other._plan_state is not None and other._plan_state[0].shape[1] == other.policy.planner.horizon
+        # A state threaded through predict from another planner is refused (it planned the old horizon forever).
+        with pytest.raises(ValueError, match="was made by another planner"):
+            other.predict(np.zeros((1, 3), np.float32), state=loaded._plan_state, episode_start=np.array([False]))
     reset = PSMPC.load(tmp_path / "mid_episode.zip", env=env, seed=0)  # force_reset: a new episode, a new draw
     reset.learn(1, reset_num_timesteps=False)
     assert reset._plan_state is not None and int(reset._plan_state[1][0]) >= 0

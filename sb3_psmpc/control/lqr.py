@@ -36,6 +36,9 @@ def _check(
         raise ValueError(f"inconsistent shapes: A {a_arr.shape}, B {b_arr.shape}, Q {q_arr.shape}, R {r_arr.shape}")
     # Both tests relative to Q's size, as the Riccati stop is: (c Q, c R) is the same problem at any scale c, and the
     # zero eigenvalues of a Q = C^T C of entries ~30 come out near -1e-12 in round-off.
+    for name, matrix in (("Q", q_arr), ("R", r_arr)):
+        if not np.isfinite(matrix).all():
+            raise ValueError(f"{name} holds NaN or inf")
     if not _symmetric(q_arr):
         raise ValueError("Q must be symmetric positive semi-definite (it is not symmetric)")
     q_arr = 0.5 * (q_arr + q_arr.T)
@@ -47,12 +50,13 @@ def _check(
     except np.linalg.LinAlgError as exc:
         raise ValueError("R must be symmetric positive definite") from exc
     if not _symmetric(r_arr):
-        raise ValueError("R must be symmetric positive definite")
-    return a_arr, b_arr, q_arr, r_arr
+        raise ValueError("R must be symmetric positive definite (it is not symmetric)")
+    return a_arr, b_arr, q_arr, 0.5 * (r_arr + r_arr.T)
 
 
 def _symmetric(matrix: NDArray[np.float64]) -> bool:
-    return float(np.abs(matrix - matrix.T).max()) <= 1e-8 * float(np.abs(matrix).max())
+    # Relative, and loose enough for a matrix built in float32 (M D M^T is symmetric to ~4e-8 of its size there).
+    return float(np.abs(matrix - matrix.T).max()) <= 1e-6 * float(np.abs(matrix).max())
 
 
 def _diverged(p: NDArray[np.float64]) -> bool:
