@@ -359,8 +359,9 @@ class MPCPolicy(BasePolicy):
 
     def state_fits(self, state: PlanState) -> bool:
         """Whether a plan state has the shapes this planner's own (:meth:`initial_state`) has, for its envs."""
-        fresh = self.initial_state(len(state[0]))
-        return all(np.shape(part) == np.shape(own) for part, own in zip(state, fresh))
+        n, horizon, kept = len(state[0]), self.planner.horizon, self.planner.optimizer.kept_count
+        expected = ((n, horizon, self.action_dim), (n,), (n, kept, horizon, self.action_dim))
+        return all(np.shape(part) == shape for part, shape in zip(state, expected))
 
     def _reset_where(self, state: PlanState, episode_start: np.ndarray | None) -> PlanState:
         mean, members, elites = (np.array(s, copy=True) for s in state)
