@@ -26,11 +26,11 @@ import numpy as np
 from sb3_psmpc.compare import (
     EVAL_SEED_OFFSET,
     RunSpec,
+    check_sweep_arguments,
     check_sweep_settings,
     read_earlier_results,
     run_many,
     seeded_evaluation,
-    sweep_settings,
     write_csv,
 )
 
@@ -150,21 +150,14 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument("--out", default="results/distill")
     args = parser.parse_args(argv)
-    for name in ("budget", "eval_points", "n_eval_episodes", "workers"):
-        if getattr(args, name) is not None and getattr(args, name) < 1:
-            parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    unknown = [env_id for env_id in args.envs if env_id not in BUDGETS]
-    if unknown and args.budget is None:
-        parser.error(f"no budget is known for {unknown} (only for {list(BUDGETS)}): pass --budget")
-    if not isinstance(args.overrides, dict):
-        parser.error(f"--overrides must be a JSON object of keyword arguments, got {args.overrides!r}")
+    check_sweep_arguments(parser, args, list(BUDGETS))
 
     os.makedirs(args.out, exist_ok=True)
     csv_path = os.path.join(args.out, "results.csv")
     # Earlier runs in --out are kept and summarised with these (their random baseline with this --n-eval-episodes):
     # they must have been made with the same settings.
     earlier = read_earlier_results(args.out)
-    check_sweep_settings(parser, args.out, sweep_settings(args), earlier)
+    check_sweep_settings(parser, args, earlier)
     specs = []
     for env_id in args.envs:
         budget = args.budget if args.budget is not None else BUDGETS[env_id]

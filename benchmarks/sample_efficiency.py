@@ -18,12 +18,12 @@ import sys
 from sb3_psmpc.compare import (
     EvalRow,
     RunSpec,
+    check_sweep_arguments,
     check_sweep_settings,
     plot,
     read_earlier_results,
     run_many,
     summarize,
-    sweep_settings,
     write_csv,
 )
 
@@ -34,11 +34,6 @@ TARGETS = {
     "Reacher-v5": (5_000, -5.0),
     "Pusher-v5": (10_000, None),  # target: SAC's return after 100,000 steps in the same harness
 }
-
-
-def check_settings(parser: argparse.ArgumentParser, args: argparse.Namespace, previous: list[EvalRow]) -> None:
-    """Write the sweep's settings into ``--out`` (``settings.json``), or refuse to go on with others than its runs'."""
-    check_sweep_settings(parser, args.out, sweep_settings(args), previous)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -73,21 +68,14 @@ def main(argv: list[str] | None = None) -> None:
         help="evaluations per run: the first multiples of budget // eval_points, the last at the budget",
     )
     args = parser.parse_args(argv)
-    for name in ("budget", "eval_points", "n_eval_episodes", "workers"):
-        if getattr(args, name) is not None and getattr(args, name) < 1:
-            parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    unknown = [env_id for env_id in args.envs if env_id not in TARGETS]
-    if unknown and args.budget is None and not args.summarize_only:
-        parser.error(f"no budget is known for {unknown} (only for {list(TARGETS)}): pass --budget")
-    if not isinstance(args.overrides, dict):
-        parser.error(f"--overrides must be a JSON object of keyword arguments, got {args.overrides!r}")
+    check_sweep_arguments(parser, args, list(TARGETS), needs_budgets=not args.summarize_only)
 
     csv_path = os.path.join(args.out, "results.csv")
     # Rows of an earlier (cut-short) sweep into the same folder are kept; finished runs are not repeated, so the
     # folder's runs must have been made with these settings (a finished CEM run would stand for an iCEM one).
     previous = read_earlier_results(args.out)
     if not args.summarize_only:
-        check_settings(parser, args, previous)
+        check_sweep_settings(parser, args, previous)
     elif not previous:  # it reads results.csv (and a cut-short sweep's results_new.csv), not progress.csv
         parser.error(f"--summarize-only: {args.out} holds no results.csv or results_new.csv rows to summarise")
 

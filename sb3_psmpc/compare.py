@@ -47,7 +47,7 @@ __all__ = [
     "write_csv",
     "read_csv",
     "read_earlier_results",
-    "sweep_settings",
+    "check_sweep_arguments",
     "check_sweep_settings",
     "plot",
     "main",
@@ -379,21 +379,32 @@ def run_many(
     return finish()
 
 
-def sweep_settings(args: argparse.Namespace) -> dict[str, Any]:
-    """The settings of a benchmark sweep that its runs' numbers depend on, as ``settings.json`` holds them."""
-    return {
+def check_sweep_arguments(
+    parser: argparse.ArgumentParser, args: argparse.Namespace, budgets: Sequence[str], needs_budgets: bool = True
+) -> None:
+    """Refuse (``parser.error``) a benchmark sweep's counts below 1, ``--overrides`` that are not keyword arguments,
+    and (``needs_budgets``) an env of ``args.envs`` outside ``budgets`` without ``--budget``."""
+    for name in ("budget", "eval_points", "n_eval_episodes", "workers"):
+        if getattr(args, name) is not None and getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    unknown = [env_id for env_id in args.envs if env_id not in budgets]
+    if unknown and args.budget is None and needs_budgets:
+        parser.error(f"no budget is known for {unknown} (only for {list(budgets)}): pass --budget")
+    if not isinstance(args.overrides, dict):
+        parser.error(f"--overrides must be a JSON object of keyword arguments, got {args.overrides!r}")
+
+
+def check_sweep_settings(parser: argparse.ArgumentParser, args: argparse.Namespace, previous: Sequence[EvalRow]) -> None:
+    """Write a benchmark sweep's settings (those its runs' numbers depend on) into ``args.out`` (``settings.json``),
+    or refuse (``parser.error``) to add runs made with other settings to the runs it holds: a resumed sweep keeps
+    them, and one summary would mix the two."""
+    out = args.out
+    settings = {
         "overrides": args.overrides,
         "n_eval_episodes": args.n_eval_episodes,
         "eval_points": args.eval_points,
         "budget": args.budget,  # None: each env's own
     }
-
-
-def check_sweep_settings(
-    parser: argparse.ArgumentParser, out: str, settings: dict[str, Any], previous: Sequence[EvalRow]
-) -> None:
-    """Write a sweep's settings into ``out`` (``settings.json``), or refuse (``parser.error``) to add runs made with
-    other settings to the runs ``out`` holds: a resumed sweep keeps them, and one summary would mix the two."""
     path = os.path.join(out, "settings.json")
     if os.path.exists(path) and previous:  # a sweep that finished no run holds none to mix
         with open(path) as file:

@@ -72,6 +72,16 @@ def _env_name(env_id: str | None) -> str:
     return f"env {env_id!r}" if env_id is not None else "this env (it has no registered id)"
 
 
+def _flatten_goal_env(env: Any) -> tuple[gym.Env | None, Any]:
+    """``(goal_env, env)``: a GoalEnv given to :meth:`PSMPC.load` or ``set_env`` and its flattened wrapper (as the
+    constructor flattens it), or ``(None, env)``; a VecEnv of one is refused, as the constructor refuses it."""
+    if isinstance(env, gym.Env) and is_goal_space(env.observation_space):
+        return env, FlattenObservation(env)
+    if isinstance(env, VecEnv) and is_goal_space(env.observation_space):
+        raise ValueError(_GOAL_VEC_ENV)
+    return None, env
+
+
 def _is_count(value: Any, least: int) -> bool:
     """Whether ``value`` is an int (not a bool) of at least ``least``."""
     return not isinstance(value, bool) and isinstance(value, (int, np.integer)) and bool(value >= least)
@@ -780,13 +790,13 @@ class PSMPC(BaseAlgorithm):
         A state saved under other planner settings (``load(path, horizon=3, force_reset=False)``, another optimizer
         or ``num_elites``) has plans or kept elites of other shapes: planned from, it crashed or silently planned
         with the old horizon."""
-        fresh = self.policy.initial_state(n_envs)
         state = self._plan_state
         if state is None or len(state[0]) != n_envs:
-            return fresh
-        if not self.policy.state_fits(state):
-            return fresh[0], np.asarray(state[1]).copy(), fresh[2]
-        return state
+            return self.policy.initial_state(n_envs)
+        if self.policy.state_fits(state):
+            return state
+        mean, _, elites = self.policy.initial_state(n_envs)
+        return mean, np.asarray(state[1]).copy(), elites
 
     def _can_fit(self) -> bool:
         # A fitted model plans; an unfitted one needs a few transitions first, whatever learning_starts says.
@@ -1226,9 +1236,10 @@ class PSMPC(BaseAlgorithm):
             observation = self._flatten_goal_obs(observation)
         if self._vec_normalize_env is not None:
             # Checked first: un-normalising broadcasts, and would stretch a wrong-shaped observation to a valid one.
-            is_vectorized_observation(np.asarray(observation), self.observation_space)
+            observation = np.asarray(observation)
+            is_vectorized_observation(observation, self.observation_space)
             vec_normalize = self._vec_normalize_env
-            if vec_normalize.norm_obs and (np.abs(np.asarray(observation)) >= vec_normalize.clip_obs).any():
+            if vec_normalize.norm_obs and (np.abs(observation) >= vec_normalize.clip_obs).any():
                 warnings.warn(
                     f"This observation was clipped by VecNormalize to +-clip_obs={vec_normalize.clip_obs}: its raw value "
                     "is lost, and the planner plans from the un-normalised clipped value, a state the env is not in. "
@@ -1236,7 +1247,7 @@ class PSMPC(BaseAlgorithm):
                     "observations to model.policy.predict",
                     stacklevel=2,
                 )
-            observation = cast(np.ndarray, vec_normalize.unnormalize_obs(np.asarray(observation)))
+            observation = cast(np.ndarray, vec_normalize.unnormalize_obs(observation))
         elif self.env is None and self._env_normalizes_obs:
             raise ValueError(
                 "This model was trained under VecNormalize(norm_obs=True): predict takes the normalised observations "
@@ -1399,11 +1410,7 @@ class PSMPC(BaseAlgorithm):
         """
         if isinstance(env, str):
             env = _make_env(env)
-        goal_env = None
-        if isinstance(env, gym.Env) and is_goal_space(env.observation_space):
-            goal_env, env = env, FlattenObservation(env)
-        elif isinstance(env, VecEnv) and is_goal_space(env.observation_space):
-            raise ValueError(_GOAL_VEC_ENV)
+        goal_env, env = _flatten_goal_env(env)
         rewind = path.tell() if isinstance(path, io.IOBase) and path.seekable() else None
         with warnings.catch_warnings(record=True) as caught:
             warnings.filterwarnings("always", message=_UNRESTORED_PREFIX)
@@ -1498,12 +1505,9 @@ class PSMPC(BaseAlgorithm):
 
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
         """SB3's ``set_env``; a GoalEnv (Dict observations) is flattened, as in the constructor and :meth:`load`."""
-        if isinstance(env, gym.Env) and is_goal_space(env.observation_space):
-            if self._goal_reward_fn is not None:
-                self._goal_reward_fn.use_env(env)
-            env = FlattenObservation(env)
-        elif isinstance(env, VecEnv) and is_goal_space(env.observation_space):
-            raise ValueError(_GOAL_VEC_ENV)
+        goal_env, env = _flatten_goal_env(env)
+        if goal_env is not None and self._goal_reward_fn is not None:
+            self._goal_reward_fn.use_env(goal_env)
         super().set_env(env, force_reset)
         self._note_obs_normalization()
         self._check_reward_at_fit = True
