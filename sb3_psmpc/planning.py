@@ -118,6 +118,9 @@ class TrajectoryEvaluator:
             raise ValueError(f"propagation must be one of {PROPAGATIONS}, got {propagation!r}")
         if reward_fn is None and not ensemble.learn_reward:
             raise ValueError("A reward_fn is needed unless the ensemble learns the reward")
+        if isinstance(num_particles, bool) or not isinstance(num_particles, int) or num_particles < 1:
+            # 0 divided by zero at plan time; -5 passed the multiple-of-members check and planned with 5 particles.
+            raise ValueError(f"num_particles must be an int >= 1, got {num_particles!r}")
         if propagation in ("ts1", "tsinf") and num_particles % ensemble.ensemble_size != 0:
             raise ValueError(
                 f"propagation={propagation!r} splits particles evenly over members: num_particles ({num_particles}) "
@@ -448,6 +451,18 @@ def _clip(x: th.Tensor, low: th.Tensor, high: th.Tensor) -> th.Tensor:
     return th.maximum(th.minimum(x, high), low)
 
 
+def _rankable(values: th.Tensor) -> th.Tensor:
+    """Returns with NaN ranked last: ``topk`` and ``argmax`` rank NaN above every number, so an objective that is NaN
+    somewhere (one passed to ``optimize`` directly; ``TrajectoryEvaluator`` cleans its own) chose those candidates."""
+    return values.masked_fill(values.isnan(), -math.inf)
+
+
+def _check_alpha(alpha: float) -> None:
+    # alpha < 0 makes the refitted variance negative (a NaN std, then NaN actions); alpha = 1 never moves the mean.
+    if not 0.0 <= alpha < 1.0:
+        raise ValueError(f"alpha (the weight of the old mean and spread in each refit) must be in [0, 1), got {alpha}")
+
+
 def _with_proposals(samples: th.Tensor, proposals: th.Tensor | None, low: th.Tensor, high: th.Tensor) -> th.Tensor:
     """The sampled candidates ``(E, N, H, A)`` followed by fixed ``proposals`` ``(E, P, H, A)`` (clipped to the
     bounds), which every iteration scores again: a policy's own plan competes with the samples for the elites."""
@@ -487,6 +502,9 @@ class CEMOptimizer:
             raise ValueError(f"num_elites must be in (0, population_size={population_size}], got {num_elites}")
         if bound_handling not in ("clip", "shrink"):
             raise ValueError(f"bound_handling must be 'clip' or 'shrink', got {bound_handling!r}")
+        if iterations < 1:
+            raise ValueError(f"iterations must be >= 1, got {iterations}")  # 0 returned the initial mean unsearched
+        _check_alpha(alpha)
         self.population_size = population_size
         self.num_elites = num_elites
         self.iterations = iterations
@@ -517,7 +535,7 @@ class CEMOptimizer:
             noise = th.randn(n_envs, self.population_size, horizon, act_dim, generator=generator, device=mean.device)
             samples = _clip(mean[:, None] + std[:, None] * noise.clamp_(-2.0, 2.0), low, high)
             samples = _with_proposals(samples, proposals, low, high)
-            values = objective(samples)
+            values = _rankable(objective(samples))
             elite_idx = values.topk(self.num_elites, dim=1).indices
             elites = samples.gather(1, elite_idx[:, :, None, None].expand(-1, -1, horizon, act_dim))
             elite_mean = elites.mean(dim=1)
@@ -601,6 +619,11 @@ class ICEMOptimizer:
             raise ValueError(f"keep_elites_fraction must be in [0, 1], got {keep_elites_fraction}")
         if iterations < 1:
             raise ValueError(f"iterations must be >= 1, got {iterations}")
+        if not population_decay > 0.0:
+            raise ValueError(f"population_decay must be > 0, got {population_decay}")  # 0 divided by zero when planning
+        if not init_std > 0.0:
+            raise ValueError(f"init_std must be > 0, got {init_std}")  # 0 never samples anything but the initial mean
+        _check_alpha(alpha)
         self.act_on = act_on
         self.population_size = population_size
         self.num_elites = num_elites
@@ -650,7 +673,7 @@ class ICEMOptimizer:
             if extra:
                 samples = th.cat([samples, *extra], dim=1)
             samples = _with_proposals(samples, proposals, low, high)
-            values = objective(samples)
+            values = _rankable(objective(samples))
             k = min(self.num_elites, samples.shape[1])
             top = values.topk(k, dim=1)
             elites = samples.gather(1, top.indices[:, :, None, None].expand(-1, -1, horizon, act_dim))
@@ -674,6 +697,8 @@ class RandomShootingOptimizer:
     kept_count = 0  # no elites carried between calls
 
     def __init__(self, population_size: int = 1000) -> None:
+        if population_size < 1:
+            raise ValueError(f"population_size must be >= 1, got {population_size}")
         self.population_size = population_size
 
     def optimize(
@@ -689,7 +714,7 @@ class RandomShootingOptimizer:
         n_envs, horizon, act_dim = init_mean.shape
         uniform = th.rand(n_envs, self.population_size, horizon, act_dim, generator=generator, device=init_mean.device)
         samples = _with_proposals(low + (high - low) * uniform, proposals, low, high)
-        values = objective(samples)
+        values = _rankable(objective(samples))
         best = values.argmax(dim=1)
         solution = samples[th.arange(n_envs, device=init_mean.device), best]
         return PlanResult(solution=solution, next_mean=solution, kept_elites=init_mean.new_zeros(n_envs, 0, horizon, act_dim))
@@ -707,6 +732,8 @@ def make_optimizer(
     if name == "icem":
         return ICEMOptimizer(population_size, num_elites, iterations, alpha=alpha, **kwargs)  # type: ignore[arg-type]
     if name == "random":
+        if kwargs:  # as CEM and iCEM refuse an option they do not take (e.g. iCEM's beta left in optimizer_kwargs)
+            raise TypeError(f"optimizer='random' takes no optimizer_kwargs, got {sorted(kwargs)}")
         return RandomShootingOptimizer(population_size)
     raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {name!r}")
 

@@ -8,6 +8,7 @@ import torch as th
 from sb3_psmpc.control import riccati_residual
 from sb3_psmpc.dynamics import ProbabilisticEnsemble
 from sb3_psmpc.planning import (
+    OPTIMIZERS,
     CEMOptimizer,
     ICEMOptimizer,
     LQRTerminalCost,
@@ -15,6 +16,7 @@ from sb3_psmpc.planning import (
     RandomShootingOptimizer,
     TrajectoryEvaluator,
     colored_noise,
+    make_optimizer,
     make_terminal_cost,
 )
 
@@ -91,6 +93,42 @@ def test_icem_refuses_an_unknown_act_on_and_settings_that_change_its_state_shape
         ICEMOptimizer(10, 2, 2, keep_elites_fraction=1.5)  # 3 kept of 2 elites
     with pytest.raises(ValueError, match="iterations must be >= 1, got 0"):
         ICEMOptimizer(10, 2, 0)
+
+
+@pytest.mark.parametrize(
+    "optimizer",
+    [CEMOptimizer(300, 30, 3), ICEMOptimizer(300, 30, 3, beta=0.0, act_on="elite-mean"), RandomShootingOptimizer(300)],
+)
+def test_a_candidate_scored_nan_is_never_chosen(optimizer) -> None:
+    """``topk``/``argmax`` rank NaN above every number: an objective that is NaN where the first action is negative
+    drew the plan below 0 (CEM -0.41, iCEM -0.38) instead of to its optimum at 0.5."""
+    target = th.full((3, 2), 0.5)
+
+    def objective(samples: th.Tensor) -> th.Tensor:
+        values = quadratic_objective(target)(samples)
+        return values.masked_fill(samples[..., 0, 0] < 0, float("nan"))
+
+    result = optimizer.optimize(objective, th.zeros(2, 3, 2), LOW, HIGH, generator=th.Generator().manual_seed(1))
+    assert bool((result.solution[..., 0, 0] >= 0).all()), result.solution[..., 0, 0]
+
+
+def test_optimizers_refuse_settings_that_plan_nan_or_nothing() -> None:
+    with pytest.raises(ValueError, match=r"alpha .* must be in \[0, 1\), got -0.5"):
+        CEMOptimizer(10, 2, 2, alpha=-0.5)  # a negative variance: NaN actions
+    with pytest.raises(ValueError, match=r"alpha .* must be in \[0, 1\), got 1.0"):
+        ICEMOptimizer(10, 2, 2, alpha=1.0)
+    with pytest.raises(ValueError, match="iterations must be >= 1, got 0"):
+        CEMOptimizer(10, 2, 0)  # returned the initial mean, unsearched
+    with pytest.raises(ValueError, match="population_decay must be > 0, got 0"):
+        ICEMOptimizer(10, 2, 2, population_decay=0)
+    with pytest.raises(ValueError, match="init_std must be > 0"):
+        ICEMOptimizer(10, 2, 2, init_std=0.0)
+    with pytest.raises(ValueError, match="population_size must be >= 1"):
+        RandomShootingOptimizer(0)
+    with pytest.raises(TypeError, match=r"optimizer='random' takes no optimizer_kwargs, got \['beta'\]"):
+        make_optimizer("random", 10, 2, 2, beta=2.5)  # an iCEM option left over was dropped silently
+    for name in OPTIMIZERS:
+        assert make_optimizer(name, 10, 2, 2).population_size == 10
 
 
 def test_cem_respects_bounds_when_optimum_is_outside() -> None:
@@ -275,6 +313,9 @@ def test_wrong_reward_shape_is_named() -> None:
 def test_particles_must_split_over_members() -> None:
     with pytest.raises(ValueError, match="multiple of ensemble_size"):
         TrajectoryEvaluator(constant_ensemble(3), lambda o, a, n: o[:, 0], None, 4, "tsinf")
+    for count in (0, -3, 1.5):  # 0 and -3 pass the multiple test: 0 divided by zero at plan time, -3 planned with 3
+        with pytest.raises(ValueError, match=f"num_particles must be an int >= 1, got {count}"):
+            TrajectoryEvaluator(constant_ensemble(3), lambda o, a, n: o[:, 0], None, count, "tsinf")  # type: ignore[arg-type]
 
 
 @pytest.mark.parametrize("n_envs", [1, 3])
