@@ -409,7 +409,13 @@ def goal_layout(space: object) -> dict[str, slice]:
     assert isinstance(space, spaces.Dict)
     layout, start = {}, 0
     for key, sub in space.spaces.items():
-        assert sub.shape is not None
+        # FlattenObservation one-hot encodes a Discrete entry (and nests a Dict), so prod(shape) put the slices in the
+        # wrong places; and compute_reward expects the goals' own values, not their one-hot codes.
+        if not isinstance(sub, (spaces.Box, spaces.MultiBinary)) or (key != "observation" and len(sub.shape) != 1):
+            raise ValueError(
+                f"Unsupported GoalEnv observation space: its {key!r} entry is {sub}. PSMPC plans with GoalEnvs whose "
+                "achieved_goal and desired_goal are 1-D Boxes (or MultiBinary) and whose observation is a Box"
+            )
         size = int(np.prod(sub.shape))
         layout[key] = slice(start, start + size)
         start += size

@@ -121,3 +121,18 @@ def test_the_harness_runs_a_goal_env_by_id(tiny_kwargs) -> None:
     for algo, overrides in (("psmpc", {**tiny_kwargs, "learning_starts": 30}), ("sac", {"learning_starts": 30})):
         rows = run_one(RunSpec(algo, "FetchReachDense-v4", 0, 60, 60, 1, overrides))
         assert [(r.algo, r.timesteps) for r in rows] == [(algo, 60)] and np.isfinite(rows[0].eval_mean)
+
+
+def test_a_goal_env_whose_goals_are_not_flat_boxes_is_refused(tiny_kwargs) -> None:
+    """FlattenObservation one-hot encodes a Discrete goal: the slices sized by its shape () read the wrong numbers,
+    and PSMPC planned on rewards of garbage without a word."""
+    from stable_baselines3.common.envs import BitFlippingEnv
+
+    env = BitFlippingEnv(n_bits=4, continuous=True, discrete_obs_space=True)
+    with pytest.raises(ValueError, match=r"'achieved_goal' entry is Discrete\(16\).*1-D Boxes"):
+        goal_layout(env.observation_space)
+    with pytest.raises(ValueError, match="Unsupported GoalEnv observation space"):
+        PSMPC("MlpPolicy", env, **tiny_kwargs)
+    binary = BitFlippingEnv(n_bits=4, continuous=True)  # MultiBinary entries flatten to their own values: taken
+    assert [s.stop - s.start for s in goal_layout(binary.observation_space).values()] == [4, 4, 4]
+    PSMPC("MlpPolicy", binary, **tiny_kwargs).learn(60)
