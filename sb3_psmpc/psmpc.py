@@ -902,6 +902,9 @@ class PSMPC(BaseAlgorithm):
                 if self._vec_normalize_env is not None:
                     lost[i] = self._clipped_by_vec_normalize(terminal, int(i))
                     terminal = self._vec_normalize_env.unnormalize_obs(terminal)
+                    if np.issubdtype(self.observation_space.dtype, np.integer):
+                        # 5 comes back as 4.9999995, and the buffer's integer arrays truncated it to 4.
+                        terminal = np.rint(cast(np.ndarray, terminal))
                 next_obs[i] = terminal
         self._check_finite(next_obs, "env.step")
         # Where an env ended its episode, new_obs holds its reset observation: the next transition's obs.

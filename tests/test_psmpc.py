@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 import torch as th
 from conftest import PointEnv, point_reward
+from gymnasium import spaces
 from stable_baselines3 import SAC
-from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback, EvalCallback
+from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback, EvalCallback, LogEveryNTimesteps
 from stable_baselines3.common.env_checker import check_env
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
@@ -945,6 +946,36 @@ def test_under_vecnormalize_predict_and_eval_callback_plan_on_raw_observations(t
     from_env, _ = model.predict(normalised, deterministic=True)
     from_raw, _ = model.policy.predict(raw, deterministic=True)
     np.testing.assert_allclose(from_env, from_raw, atol=1e-6)
+
+
+class _IntegerCounter(gym.Env):
+    """Integer observations (t, 7), t one higher each step: every stored transition's delta is (1, 0)."""
+
+    observation_space = spaces.Box(-1000, 1000, (2,), np.int64)
+    action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        super().reset(seed=seed)
+        self.t = int(self.np_random.integers(0, 50))
+        return np.array([self.t, 7], dtype=np.int64), {}
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+        self.t += 1
+        return np.array([self.t, 7], dtype=np.int64), 0.0, self.t % 5 == 0, False, {}
+
+
+def test_under_vecnormalize_an_integer_terminal_observation_is_stored_as_its_integer(tiny_kwargs) -> None:
+    """The terminal observation is un-normalised from VecNormalize's output: 5 came back as 4.9999995, and the
+    buffer's integer arrays stored 4, a delta of 0 for the model to learn."""
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    env = VecNormalize(make_vec_env(lambda: gym.wrappers.TimeLimit(_IntegerCounter(), 4), n_envs=2, seed=0), clip_obs=1e6)
+    model = PSMPC("MlpPolicy", env, learn_reward=True, seed=0, **{**tiny_kwargs, "learning_starts": 10_000})
+    model.learn(150)
+    data = model.replay_buffer.all_transitions()
+    ended = model.replay_buffer.dones[: model.replay_buffer.size()].reshape(-1) > 0.5
+    assert ended.sum() > 20
+    np.testing.assert_array_equal(data.next_obs - data.obs, np.tile([1, 0], (len(data.obs), 1)))
 
 
 def test_a_model_trained_under_vecnormalize_needs_its_statistics_to_predict_after_load(tiny_kwargs, tmp_path) -> None:
