@@ -747,7 +747,7 @@ class PSMPC(BaseAlgorithm):
                 self._dump_due = self._dump_due or log_interval is not None
                 callback.on_rollout_start()
             if self._dump_due:  # the episode that ended on the last step, and the refit it made due
-                self._dump_logs()
+                self.dump_logs()
                 self._dump_due = False
             if random_phase:
                 actions = np.stack([self.action_space.sample() for _ in range(self.env.num_envs)])  # line 1: random
@@ -779,7 +779,7 @@ class PSMPC(BaseAlgorithm):
             self._actor_fits = actor_fits
             self._dump_due = self._dump_due or log_interval is not None  # one row with the last refit's
         if self._dump_due:
-            self._dump_logs()
+            self.dump_logs()
             self._dump_due = False
         callback.on_training_end()
         return self
@@ -1282,7 +1282,7 @@ class PSMPC(BaseAlgorithm):
             raise ValueError("No actor to export: this model was built with distill=False")
         self.policy.actor.save(str(path))
 
-    def _dump_logs(self) -> None:
+    def dump_logs(self) -> None:
         time_elapsed = max((time.time_ns() - self.start_time) / 1e9, sys.float_info.epsilon)
         fps = int((self.num_timesteps - self._num_timesteps_at_start) / time_elapsed)
         self.logger.record("time/episodes", self._episode_num, exclude="tensorboard")

@@ -217,6 +217,16 @@ def test_the_last_refit_of_a_learn_that_ends_mid_episode_is_logged(tiny_kwargs) 
     assert [values["train/n_transitions"] for values in fits] == [50, 200]  # the old code wrote only the first
 
 
+def test_log_every_n_timesteps_writes_a_row_every_n_steps(tiny_kwargs) -> None:
+    # SB3's LogEveryNTimesteps calls model.dump_logs(): the base class's raised NotImplementedError.
+    capture = CaptureLog()
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, **tiny_kwargs)
+    model.set_logger(Logger(folder=None, output_formats=[capture]))
+    model.learn(150, callback=LogEveryNTimesteps(n_steps=25), log_interval=None)
+    steps = [values.get("time/total_timesteps") for values in capture.dumps]
+    assert [step for step in steps if step is not None and step % 25 == 0] == [25, 50, 75, 100, 125, 150]
+
+
 def test_on_step_false_stops_training(tiny_kwargs) -> None:
     hooks = HookRecorder(stop_at=30)
     model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, **tiny_kwargs)
