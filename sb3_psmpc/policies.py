@@ -116,6 +116,17 @@ def save_policy_file(policy: BasePolicy, path: Any) -> None:
         file.write(payload.getbuffer())
 
 
+def _hidden_widths(net_arch: Any, default: list[int], name: str) -> list[int]:
+    """``net_arch`` as a list of positive int widths: ``"64"`` iterated into [6, 4], ``[16.7]`` failed deep in
+    ``nn.Linear`` and ``[0]`` built a net that always predicts its bias."""
+    if net_arch is None:
+        return list(default)
+    widths = list(net_arch) if isinstance(net_arch, (list, tuple)) else None
+    if widths is None or not all(isinstance(w, (int, np.integer)) and not isinstance(w, bool) and w >= 1 for w in widths):
+        raise ValueError(f"{name} must be a list of positive int layer widths (e.g. [200, 200]), got {net_arch!r}")
+    return [int(w) for w in widths]
+
+
 def _observation_seed(obs: np.ndarray) -> int:
     """A 56-bit seed from the bytes of the float32 observation: equal observations give equal seeds."""
     digest = hashlib.blake2b(np.ascontiguousarray(obs, dtype=np.float32).tobytes(), digest_size=7).digest()
@@ -227,7 +238,7 @@ class MPCPolicy(BasePolicy):
         if deterministic_noise not in DETERMINISTIC_NOISES:
             raise ValueError(f"deterministic_noise must be one of {DETERMINISTIC_NOISES}, got {deterministic_noise!r}")
         self.deterministic_noise = deterministic_noise
-        self.net_arch = list(net_arch) if net_arch is not None else [200, 200, 200, 200]
+        self.net_arch = _hidden_widths(net_arch, [200, 200, 200, 200], "net_arch")
         self.activation = activation
         self.ensemble_size = ensemble_size
         self.learn_reward = learn_reward
@@ -655,7 +666,7 @@ class ActorPolicy(BasePolicy):
         activations = {"relu": th.nn.ReLU, "silu": th.nn.SiLU, "tanh": th.nn.Tanh, "elu": th.nn.ELU}
         if activation not in activations:
             raise ValueError(f"Unknown activation {activation!r}; choose one of {sorted(activations)}")
-        self.net_arch = list(net_arch) if net_arch is not None else [256, 256]
+        self.net_arch = _hidden_widths(net_arch, [256, 256], "The actor's net_arch (PSMPC's policy_kwargs actor_net_arch)")
         self.activation = activation
         self.learning_rate = learning_rate
         self.log_std_bounds = tuple(log_std_bounds)

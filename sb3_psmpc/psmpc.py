@@ -135,6 +135,26 @@ def _check_observation_space(space: spaces.Space) -> None:
         raise ValueError(f"Unsupported observation space {space} (image or multi-dimensional): PSMPC needs {supported}")
 
 
+# The policy arguments PSMPC builds from its own, by the PSMPC argument that sets each where the names differ.
+_POLICY_KWARG_SOURCES = {
+    "model_learning_rate": "learning_rate",
+    "actor_kwargs": "actor_learning_rate, and policy_kwargs' actor_net_arch / actor_features",
+}
+
+
+def _check_no_built_policy_kwargs(user_kwargs: dict[str, Any], built: set[str]) -> None:
+    """Refuses ``policy_kwargs`` that PSMPC builds itself: they replaced the model's own setting silently (a
+    ``horizon`` there planned another horizon than ``model.horizon`` said, and ``load(horizon=...)`` did nothing)."""
+    clashes = sorted(set(user_kwargs) & (built - {"frozen_obs_dims"}))
+    if clashes:
+        sources = ", ".join(f"{key} -> {_POLICY_KWARG_SOURCES.get(key, key)}" for key in clashes)
+        raise ValueError(
+            f"policy_kwargs sets {clashes}, which PSMPC builds from its own arguments: pass them to PSMPC directly "
+            f"({sources}). A model saved with them loads with PSMPC.load(path, custom_objects={{'policy_kwargs': "
+            "{...the saved policy_kwargs without them...}}, <argument>=<value>)"
+        )
+
+
 class PSMPC(BaseAlgorithm):
     """Model Predictive Control with Posterior Sampling (Cao et al.), PETS-style ensemble and CEM planner.
 
@@ -671,6 +691,12 @@ class PSMPC(BaseAlgorithm):
             )
         policy_kwargs["plan_with_actor"] = self.plan_with_actor
         policy_kwargs["exploration"] = self.exploration  # what predict(deterministic=False) plans with
+        _check_no_built_policy_kwargs(user_kwargs, set(policy_kwargs) | {"actor_kwargs"})
+        if "frozen_obs_dims" in policy_kwargs and "frozen_obs_dims" in user_kwargs:
+            # A GoalEnv's goal stays frozen: the user's dims add to it rather than replace it.
+            user_kwargs["frozen_obs_dims"] = sorted(
+                set(policy_kwargs["frozen_obs_dims"]) | set(user_kwargs["frozen_obs_dims"])
+            )
         policy_kwargs.update(user_kwargs)
         self._fit_schedule_to(self.n_envs)
         self.policy = self.policy_class(self.observation_space, self.action_space, self.lr_schedule, **policy_kwargs)

@@ -55,6 +55,9 @@ def test_desired_goal_is_frozen_in_planning(tiny_kwargs) -> None:
     assert layout is not None
     goal = layout["desired_goal"]
     assert model.policy.evaluator.frozen_dims == list(range(goal.start, goal.stop))
+    # Dims the user freezes add to the goal's (they replaced them, and the planner let the goal drift).
+    extra = PSMPC("MlpPolicy", ENV_ID, seed=0, **{**tiny_kwargs, "policy_kwargs": {"net_arch": [32], "frozen_obs_dims": [0]}})
+    assert extra.policy.evaluator.frozen_dims == [0, *range(goal.start, goal.stop)]
 
 
 def test_load_with_a_goal_env_flattens_it_as_the_constructor_does(tiny_kwargs, tmp_path) -> None:

@@ -836,6 +836,31 @@ def test_planner_options_of_policy_kwargs_survive_save_load(tiny_kwargs, tmp_pat
     assert not np.array_equal(plain.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
 
 
+def test_policy_kwargs_that_psmpc_builds_itself_are_refused_not_silently_used(tiny_kwargs, tmp_path) -> None:
+    # They replaced PSMPC's own setting: model.horizon said 5 while the planner planned 9, and load(horizon=...) did nothing.
+    for key, value, named in (
+        ("horizon", 9, "horizon"),
+        ("model_learning_rate", 0.1, "learning_rate"),
+        ("actor_kwargs", {}, "actor_learning_rate"),
+    ):
+        with pytest.raises(ValueError, match=named):
+            PSMPC("MlpPolicy", "Pendulum-v1", **{**tiny_kwargs, "policy_kwargs": {**tiny_kwargs["policy_kwargs"], key: value}})
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, **tiny_kwargs)
+    path = tmp_path / "psmpc.zip"
+    model.save(path)
+    assert PSMPC.load(path, horizon=12).policy.planner.horizon == 12
+    with pytest.raises(ValueError, match="custom_objects"):
+        PSMPC.load(path, custom_objects={"policy_kwargs": {**model.policy_kwargs, "horizon": 9}})
+
+
+@pytest.mark.parametrize("net_arch", ["64", [16.7], [0], [32, -1], [True]])
+def test_a_net_arch_that_is_not_a_list_of_positive_widths_is_refused(tiny_kwargs, net_arch: Any) -> None:
+    with pytest.raises(ValueError, match="net_arch must be a list of positive int"):
+        PSMPC("MlpPolicy", "Pendulum-v1", **{**tiny_kwargs, "policy_kwargs": {"net_arch": net_arch}})
+    with pytest.raises(ValueError, match="actor's net_arch"):
+        PSMPC("MlpPolicy", "Pendulum-v1", distill=True, **{**tiny_kwargs, "policy_kwargs": {"actor_net_arch": net_arch}})
+
+
 def test_n_envs_batched_learning(tiny_kwargs) -> None:
     env = make_vec_env("Pendulum-v1", n_envs=2, seed=0)
     model = PSMPC("MlpPolicy", env, seed=0, **tiny_kwargs)
