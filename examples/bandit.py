@@ -292,6 +292,19 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--grid", type=int, default=201, help="number of candidate actions")
     parser.add_argument("--seed", type=int, default=0, help="seed of the Fig. 2 panel")
     args = parser.parse_args(argv)
+    # --rounds 0 crashed on the empty regret arrays after every run, and --n-init 0 fitted the first round on no data.
+    for flag, value in (
+        ("--seeds", args.seeds),
+        ("--rounds", args.rounds),
+        ("--n-init", args.n_init),
+        ("--members", args.members),
+        ("--train-steps", args.train_steps),
+        ("--grid", args.grid),
+    ):
+        if value < 1:
+            parser.error(f"{flag} must be >= 1, got {value}")
+    if not np.isfinite(args.kappa):
+        parser.error(f"--kappa must be finite, got {args.kappa}")
 
     threads = torch.get_num_threads()
     # Tiny networks: thread start-up costs more than it saves.

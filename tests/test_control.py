@@ -72,6 +72,9 @@ def test_sysid_ridge_and_validation() -> None:
     bad[3, 1] = np.nan
     with pytest.raises(ValueError, match="NaN or inf"):
         fit_linear_dynamics(bad, u, x_next)
+    for ridge in (np.nan, np.inf, -1.0):
+        with pytest.raises(ValueError, match="ridge must be finite and >= 0"):
+            fit_linear_dynamics(x, u, x_next, ridge=ridge)
 
 
 def test_expm_and_zoh_against_closed_forms() -> None:
@@ -256,8 +259,9 @@ def test_pid_anti_windup_and_no_derivative_kick() -> None:
     assert float(kick(5.0, 0.2)) == pytest.approx(-2.0)  # the measurement moving does
     kick.reset()
     assert float(kick(5.0, 3.0)) == 0.0  # after reset, no finite difference against stale data
-    with pytest.raises(ValueError):
-        PID(kp=1.0, dt=0.0)
+    for dt in (0.0, np.nan, np.inf):
+        with pytest.raises(ValueError, match="dt must be finite and > 0"):
+            PID(kp=1.0, dt=dt)
 
 
 # -------------------------------------------------------------------------------------------- examples
@@ -305,3 +309,12 @@ def test_bandit_example_runs(tmp_path: Path) -> None:
     assert set(result["regrets"]) == {"UCB", "Thompson", "greedy", "random"}
     for regret in result["regrets"].values():
         assert regret.shape == (1, 3) and np.all(regret >= -1e-12)
+
+
+def test_bandit_example_refuses_empty_runs_before_any_work(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    example = _load_example("bandit")
+    for flag in ("--rounds", "--seeds", "--n-init", "--members", "--train-steps", "--grid"):
+        with pytest.raises(SystemExit):
+            example.main(["--out", str(tmp_path / "fig2.png"), flag, "0"])
+        assert f"{flag} must be >= 1" in capsys.readouterr().err
+    assert not (tmp_path / "fig2.png").exists()  # refused before the figure's fits

@@ -38,8 +38,8 @@ def fit_linear_dynamics(
         if not np.isfinite(array).all():
             rows = np.flatnonzero(~np.isfinite(array).all(axis=1))
             raise ValueError(f"NaN or inf in {name} at rows {rows[:10].tolist()}: drop those transitions before fitting")
-    if ridge < 0.0:
-        raise ValueError(f"ridge must be >= 0, got {ridge}")
+    if not (np.isfinite(ridge) and ridge >= 0.0):  # NaN passed "ridge < 0" and returned NaN matrices
+        raise ValueError(f"ridge must be finite and >= 0, got {ridge}")
     n = x.shape[1]
     z = np.concatenate([x, u], axis=1)
     if ridge > 0.0:

@@ -36,8 +36,8 @@ class PID:
         dt: float = 1.0,
         output_limits: tuple[ArrayLike | None, ArrayLike | None] = (None, None),
     ) -> None:
-        if dt <= 0.0:
-            raise ValueError(f"dt must be > 0, got {dt}")
+        if not (np.isfinite(dt) and dt > 0.0):  # NaN passed "dt <= 0" and made every output NaN
+            raise ValueError(f"dt must be finite and > 0, got {dt}")
         self.kp = np.asarray(kp, dtype=np.float64)
         self.ki = np.asarray(ki, dtype=np.float64)
         self.kd = np.asarray(kd, dtype=np.float64)
