@@ -468,8 +468,11 @@ class GoalEnvReward:
                     "pass the env to PSMPC.load(path, env=...) or to model.set_env(env)"
                 )
             self.use_env(gym.make(self.env_spec if self.env_spec is not None else self.env_id))  # type: ignore[arg-type]
-        achieved = next_obs[:, self.layout["achieved_goal"]].detach().cpu().numpy()
-        desired = next_obs[:, self.layout["desired_goal"]].detach().cpu().numpy()
+        # Any leading batch shape, as the other reward functions take: compute_reward gets them flattened to (N, goal).
+        batch_shape = next_obs.shape[:-1]
+        flat = next_obs.reshape(-1, next_obs.shape[-1])
+        achieved = flat[:, self.layout["achieved_goal"]].detach().cpu().numpy()
+        desired = flat[:, self.layout["desired_goal"]].detach().cpu().numpy()
         compute_reward = self._compute_reward
         assert compute_reward is not None
         try:
@@ -481,4 +484,9 @@ class GoalEnvReward:
                 f"{achieved.shape} and no info (predicted transitions have none). Make compute_reward work so, or pass "
                 "reward_fn= (a batched torch function of obs, action, next_obs) or learn_reward=True"
             ) from error
-        return th.as_tensor(values, device=next_obs.device)
+        if values.size != flat.shape[0]:
+            raise ValueError(
+                f"The GoalEnv's compute_reward returned {values.size} values for a batch of {flat.shape[0]} goals: it "
+                "must return one reward per row of achieved_goal"
+            )
+        return th.as_tensor(values, device=next_obs.device).reshape(batch_shape)

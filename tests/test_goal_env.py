@@ -32,6 +32,13 @@ def test_goal_reward_matches_env_on_real_transitions() -> None:
     o, a, n = (th.as_tensor(np.array(x), dtype=th.float32) for x in zip(*rows))
     ours = reward_fn(o, a, n).numpy()
     np.testing.assert_allclose(ours, np.array(rewards), atol=1e-6)
+    # Any leading batch shape, as the other reward functions take (it took only (N, obs_dim)).
+    batched = reward_fn(o.reshape(4, 10, -1), a.reshape(4, 10, -1), n.reshape(4, 10, -1))
+    assert batched.shape == (4, 10)
+    np.testing.assert_array_equal(batched.reshape(-1).numpy(), ours)
+    one_value = GoalEnvReward(ENV_ID, layout, compute_reward=lambda achieved, desired, info: 0.0)
+    with pytest.raises(ValueError, match="returned 1 values for a batch of 40"):
+        one_value(o, a, n)
 
 
 def test_psmpc_on_fetch_reach(tiny_kwargs) -> None:
