@@ -139,6 +139,12 @@ def check_fit_options(
         raise ValueError(f"patience must be an int >= 1 (epochs without improvement before stopping), got {patience!r}")
 
 
+def _float_array(array: np.ndarray) -> np.ndarray:
+    """``array`` as it is when float32 or float64 (the buffer's own, not copied), else as float64."""
+    array = np.asarray(array)
+    return array if array.dtype in (np.float32, np.float64) else array.astype(np.float64)
+
+
 class ProbabilisticEnsemble(nn.Module):
     """``M`` Gaussian MLPs ``N(mu, sigma^2 | x, u)`` over the state delta, evaluated in one batched pass.
 
@@ -520,10 +526,24 @@ class ProbabilisticEnsemble(nn.Module):
             ``False`` trains on raw deltas (mean 0 / std 1 in the target normaliser)
         """
         check_fit_options(loss_type, selection, holdout_ratio, patience)
+        for name, value in (("learning_rate", learning_rate), ("weight_decay", weight_decay)):
+            # Written into the optimizer's settings, which Adam checks only when built: NaN made the bounds NaN.
+            if value is not None and not (math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"{name} must be finite and >= 0, got {value}")
         if self.learn_reward and rewards is None:
             raise ValueError("This ensemble learns the reward, so fit() needs rewards")
-        if len(obs) < MIN_FIT_TRANSITIONS:
-            raise ValueError(f"fit() needs at least {MIN_FIT_TRANSITIONS} transitions, got {len(obs)}")
+        # Integer (uint8: 0 - 1 = 255) and half-precision arrays: deltas and statistics in float64.
+        obs, actions, next_obs = (_float_array(array) for array in (obs, actions, next_obs))
+        rewards = None if rewards is None else _float_array(rewards)
+        n = len(obs)
+        expected = {"obs": (n, self.obs_dim), "actions": (n, self.action_dim), "next_obs": (n, self.obs_dim)}
+        for name, array in (("obs", obs), ("actions", actions), ("next_obs", next_obs)):
+            if array.shape != expected[name]:  # next_obs of one row broadcast against every obs, silently
+                raise ValueError(f"fit() expects {name} of shape (N, {expected[name][1]}) with N = {n}, got {array.shape}")
+        if rewards is not None and rewards.shape not in ((n,), (n, 1)):
+            raise ValueError(f"fit() expects rewards of shape ({n},), got {rewards.shape}")
+        if n < MIN_FIT_TRANSITIONS:
+            raise ValueError(f"fit() needs at least {MIN_FIT_TRANSITIONS} transitions, got {n}")
         named = {"obs": obs, "actions": actions, "next_obs": next_obs, **({"rewards": rewards} if rewards is not None else {})}
         for name, array in named.items():
             finite = np.isfinite(np.asarray(array)).reshape(len(array), -1).all(axis=1)
@@ -534,7 +554,6 @@ class ProbabilisticEnsemble(nn.Module):
         start = time.perf_counter()
         rng = rng if rng is not None else np.random.default_rng()
         device = self.input_mean.device
-        n = len(obs)
         targets_np = next_obs - obs
         if self.learn_reward:
             assert rewards is not None
@@ -556,9 +575,16 @@ class ProbabilisticEnsemble(nn.Module):
             th.as_tensor(obs, dtype=th.float32, device=device), th.as_tensor(actions, dtype=th.float32, device=device)
         )
         targets = (th.as_tensor(targets_np, dtype=th.float32, device=device) - self.target_mean) / self.target_std
+        for name, tensor in (
+            ("obs or actions", inputs),
+            ("next_obs - obs" + (" or rewards" if self.learn_reward else ""), targets),
+        ):
+            if not bool(th.isfinite(tensor).all()):  # finite in float64, beyond float32's 3.4e38: every weight went NaN
+                raise ValueError(f"{name} hold values beyond float32's range (about 3.4e38): refusing to fit on them")
         train_idx_t = th.as_tensor(train_idx, device=device)
-        # Early stopping and the report score the holdout split, or the training split when there is none.
-        eval_idx = holdout_idx if n_holdout > 0 else train_idx
+        # Early stopping and the report score the holdout split, or, when there is none, at most max_holdout rows of
+        # the training split (all of a 1M-row buffer took ~9 GB and ~100 s per epoch).
+        eval_idx = holdout_idx if n_holdout > 0 else train_idx[:max_holdout]
         eval_in = inputs[eval_idx].unsqueeze(0).expand(self.ensemble_size, -1, -1)
         eval_out = targets[eval_idx].unsqueeze(0).expand(self.ensemble_size, -1, -1)
 

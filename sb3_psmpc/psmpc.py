@@ -7,6 +7,7 @@ same algorithm without posterior sampling (the paper's baseline).
 from __future__ import annotations
 
 import io
+import math
 import pathlib
 import pickle
 import sys
@@ -85,6 +86,11 @@ def _flatten_goal_env(env: Any) -> tuple[gym.Env | None, Any]:
 def _is_count(value: Any, least: int) -> bool:
     """Whether ``value`` is an int (not a bool) of at least ``least``."""
     return not isinstance(value, bool) and isinstance(value, (int, np.integer)) and bool(value >= least)
+
+
+def _is_number(value: object) -> bool:
+    """A finite int or float (not a bool, not NaN)."""
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool) and math.isfinite(value)
 
 
 # Observation bounds up to this size are sampled by the reward_fn probe; wider ones count as unbounded.
@@ -598,6 +604,11 @@ class PSMPC(BaseAlgorithm):
             raise ValueError(f"relabel must be one of {RELABEL_MODES}, got {self.relabel!r}")
         if not (isinstance(self.actor_learning_rate, (int, float)) and self.actor_learning_rate > 0):
             raise ValueError(f"actor_learning_rate must be a number > 0, got {self.actor_learning_rate!r}")
+        if not callable(self.learning_rate) and not (_is_number(self.learning_rate) and self.learning_rate >= 0):
+            # A schedule's values are checked by each refit (ProbabilisticEnsemble.fit).
+            raise ValueError(f"learning_rate must be a finite number >= 0 or a schedule, got {self.learning_rate!r}")
+        if not (_is_number(self.weight_decay) and self.weight_decay >= 0):
+            raise ValueError(f"weight_decay must be a finite number >= 0, got {self.weight_decay!r}")
         if self.distill and self.label_states_per_iter == 0 and not self.relabel.startswith("executed"):
             raise ValueError(
                 f"label_states_per_iter=0 with relabel={self.relabel!r} gives the actor no labels: label some states, or "

@@ -465,6 +465,16 @@ def test_a_count_that_is_no_int_or_too_small_is_refused_at_construction(name: st
         PSMPC("MlpPolicy", "Pendulum-v1", population_size=8, **{name: bad})
 
 
+@pytest.mark.parametrize(
+    "name, bad", [("learning_rate", -1e-3), ("learning_rate", float("nan")), ("weight_decay", None), ("weight_decay", -1e-5)]
+)
+def test_a_model_learning_rate_or_weight_decay_that_is_not_finite_and_non_negative_is_refused(name: str, bad: Any) -> None:
+    # A negative rate ran gradient ascent on the NLL; NaN made the log-variance bounds NaN (at the first refit, after
+    # learning_starts random steps); weight_decay=None failed inside Adam.
+    with pytest.raises(ValueError, match=f"{name} must be a finite number >= 0"):
+        PSMPC("MlpPolicy", "Pendulum-v1", **{name: bad})
+
+
 def test_a_setting_built_into_the_planner_cannot_be_changed_on_a_built_model(tiny_kwargs, tmp_path) -> None:
     # model.horizon = 15 left the live planner at 5 but was saved: the loaded model planned with 15 (and a changed
     # ensemble_size made the file unloadable).

@@ -300,6 +300,65 @@ def test_fit_refuses_non_finite_data_and_bad_split_settings() -> None:
         ens.fit(obs, act, next_obs, epochs=1, loss_type="mse", selection="nll")
 
 
+def test_fit_refuses_mismatched_shapes_values_beyond_float32_and_bad_rates() -> None:
+    obs, act, next_obs = _transitions(200)
+    ens = ProbabilisticEnsemble(3, 2, ensemble_size=2, hidden_sizes=(16,), learn_reward=True)
+    rewards = obs[:, 0].copy()
+    # Each of these broadcast (or scrambled the rewards) and fitted silently.
+    for shapes, match in (
+        ((obs, act, next_obs[:1], rewards), r"next_obs of shape \(N, 3\) with N = 200, got \(1, 3\)"),
+        ((obs, act, next_obs[0], rewards), r"next_obs of shape \(N, 3\) with N = 200, got \(3,\)"),
+        ((obs, act[:, :1], next_obs, rewards), r"actions of shape \(N, 2\)"),
+        ((obs, act, next_obs, rewards.reshape(100, 2)), r"rewards of shape \(200,\), got \(100, 2\)"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            ens.fit(*shapes, epochs=1)  # type: ignore[misc]
+    huge = obs * 1e39  # finite in float64: the model's float32 copy was inf, then every weight NaN
+    with pytest.raises(ValueError, match="beyond float32's range"):
+        ens.fit(huge, act, huge + 1.0, rewards, epochs=1)
+    for learning_rate, weight_decay, match in (
+        (np.nan, None, "learning_rate"),
+        (-0.01, None, "learning_rate"),
+        (1e-3, np.inf, "weight_decay"),
+    ):
+        with pytest.raises(ValueError, match=rf"{match} must be finite and >= 0"):
+            optimizer = th.optim.Adam(ens.parameters())  # built valid: Adam checks its settings only then
+            ens.fit(obs, act, next_obs, rewards, optimizer, 1, learning_rate=learning_rate, weight_decay=weight_decay)
+    assert not ens.fitted
+
+
+def test_fit_takes_integer_observations_as_numbers() -> None:
+    rng = np.random.default_rng(0)
+    obs = rng.integers(1, 250, size=(200, 2)).astype(np.uint8)
+    act = rng.uniform(-1, 1, size=(200, 1)).astype(np.float32)
+    next_obs = (obs.astype(np.int64) + np.where(act > 0, 1, -1)).astype(np.uint8)  # a step of +-1
+    as_uint8 = ProbabilisticEnsemble(2, 1, ensemble_size=2, hidden_sizes=(16,))
+    as_float = ProbabilisticEnsemble(2, 1, ensemble_size=2, hidden_sizes=(16,))
+    as_uint8.fit(obs, act, next_obs, epochs=1, rng=np.random.default_rng(1))
+    as_float.fit(obs.astype(np.float64), act, next_obs.astype(np.float64), epochs=1, rng=np.random.default_rng(1))
+    # uint8 subtraction wrapped -1 to 255: target mean ~122 and std ~127 instead of ~0 and ~1.
+    th.testing.assert_close(as_uint8.target_mean, as_float.target_mean)
+    th.testing.assert_close(as_uint8.target_std, as_float.target_std)
+    assert float(as_uint8.target_std.max()) < 1.5
+
+
+def test_without_a_holdout_early_stopping_scores_at_most_max_holdout_training_rows() -> None:
+    obs, act, next_obs = _transitions(400)
+    ens = ProbabilisticEnsemble(3, 2, ensemble_size=2, hidden_sizes=(16,))
+    rows_seen: list[int] = []
+    loss = ens.loss
+
+    def recording_loss(inputs: th.Tensor, targets: th.Tensor, loss_type: str = "nll") -> tuple[th.Tensor, th.Tensor]:
+        rows_seen.append(inputs.shape[1])
+        return loss(inputs, targets, loss_type)
+
+    ens.loss = recording_loss  # type: ignore[method-assign,assignment]
+    report = ens.fit(obs, act, next_obs, epochs=2, batch_size=16, holdout_ratio=0.0, max_holdout=30)
+    assert report.n_holdout == 0
+    # Minibatches of 16 and scores of 30 rows; the old code scored all 400 training rows every epoch.
+    assert max(rows_seen) == 30 and 16 in rows_seen
+
+
 def test_an_mse_fit_reports_no_holdout_nll() -> None:
     obs, act, next_obs = _transitions(200)
     ens = ProbabilisticEnsemble(3, 2, ensemble_size=2, hidden_sizes=(16,))
