@@ -526,6 +526,11 @@ class ProbabilisticEnsemble(nn.Module):
             ``False`` trains on raw deltas (mean 0 / std 1 in the target normaliser)
         """
         check_fit_options(loss_type, selection, holdout_ratio, patience)
+        for name, count, least in (("epochs", epochs, 0), ("batch_size", batch_size, 1), ("max_holdout", max_holdout, 0)):
+            if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or count < least:
+                raise ValueError(
+                    f"{name} must be an int >= {least}, got {count!r}"
+                )  # batch_size=-1 or epochs=-1 trained on nothing
         for name, value in (("learning_rate", learning_rate), ("weight_decay", weight_decay)):
             # Written into the optimizer's settings, which Adam checks only when built: NaN made the bounds NaN.
             if value is not None and not (math.isfinite(value) and value >= 0.0):

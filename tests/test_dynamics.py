@@ -324,6 +324,12 @@ def test_fit_refuses_mismatched_shapes_values_beyond_float32_and_bad_rates() -> 
         with pytest.raises(ValueError, match=rf"{match} must be finite and >= 0"):
             optimizer = th.optim.Adam(ens.parameters())  # built valid: Adam checks its settings only then
             ens.fit(obs, act, next_obs, rewards, optimizer, 1, learning_rate=learning_rate, weight_decay=weight_decay)
+    for counts, match in (
+        ({"batch_size": 0}, "batch_size must be an int >= 1"),
+        ({"epochs": -1}, "epochs must be an int >= 0"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            ens.fit(obs, act, next_obs, rewards, **counts)  # type: ignore[arg-type]
     assert not ens.fitted
 
 
