@@ -139,6 +139,22 @@ def check_fit_options(
         raise ValueError(f"patience must be an int >= 1 (epochs without improvement before stopping), got {patience!r}")
 
 
+_FLOAT32_HALF_MAX = float(np.finfo(np.float32).max) / 2
+# Rows of the training split that early stopping scores when a fit has no holdout.
+SCORED_TRAIN_ROWS = 5000
+
+
+def hidden_widths(widths: Any, default: list[int], name: str) -> list[int]:
+    """``widths`` as a list of positive int layer widths (``default`` for ``None``): ``"64"`` iterated into
+    [6, 4], ``[16.7]`` failed deep in a matmul and ``[0]`` built a net that always predicts its bias."""
+    if widths is None:
+        return list(default)
+    listed = list(widths) if isinstance(widths, (list, tuple)) else None
+    if listed is None or not all(isinstance(w, (int, np.integer)) and not isinstance(w, bool) and w >= 1 for w in listed):
+        raise ValueError(f"{name} must be a list of positive int layer widths (e.g. [200, 200]), got {widths!r}")
+    return [int(w) for w in listed]
+
+
 def _float_array(array: np.ndarray) -> np.ndarray:
     """``array`` as it is when float32 or float64 (the buffer's own, not copied), else as float64."""
     array = np.asarray(array)
@@ -185,7 +201,7 @@ class ProbabilisticEnsemble(nn.Module):
         self.obs_dim = obs_dim
         self.action_dim = action_dim
         self.ensemble_size = ensemble_size
-        self.hidden_sizes = tuple(int(h) for h in hidden_sizes)
+        self.hidden_sizes = tuple(hidden_widths(hidden_sizes, [], "hidden_sizes"))
         self.activation = activation
         self.learn_reward = learn_reward
         self.in_dim = obs_dim + action_dim
@@ -563,6 +579,15 @@ class ProbabilisticEnsemble(nn.Module):
         if self.learn_reward:
             assert rewards is not None
             targets_np = np.concatenate([targets_np, rewards.reshape(-1, 1)], axis=-1)
+        target_name = "next_obs - obs" + (" or rewards" if self.learn_reward else "")
+        for name, array in (("obs", obs), ("actions", actions), (target_name, targets_np)):
+            # Finite in float64 but not in the model's float32 (every weight went NaN). Checked before anything is
+            # refitted; half the range, so that the normalisers' differences stay finite too.
+            if float(np.abs(array).max()) > _FLOAT32_HALF_MAX:
+                raise ValueError(
+                    f"{name} hold values beyond the model's float32 range (|x| up to {_FLOAT32_HALF_MAX:.1e}, half of "
+                    "float32's maximum): refusing to fit on them"
+                )
         previous = [self.input_mean.clone(), self.input_std.clone(), self.target_mean.clone(), self.target_std.clone()]
         self.fit_normalizer(obs, actions)
         if standardize_targets:
@@ -580,16 +605,10 @@ class ProbabilisticEnsemble(nn.Module):
             th.as_tensor(obs, dtype=th.float32, device=device), th.as_tensor(actions, dtype=th.float32, device=device)
         )
         targets = (th.as_tensor(targets_np, dtype=th.float32, device=device) - self.target_mean) / self.target_std
-        for name, tensor in (
-            ("obs or actions", inputs),
-            ("next_obs - obs" + (" or rewards" if self.learn_reward else ""), targets),
-        ):
-            if not bool(th.isfinite(tensor).all()):  # finite in float64, beyond float32's 3.4e38: every weight went NaN
-                raise ValueError(f"{name} hold values beyond float32's range (about 3.4e38): refusing to fit on them")
         train_idx_t = th.as_tensor(train_idx, device=device)
-        # Early stopping and the report score the holdout split, or, when there is none, at most max_holdout rows of
-        # the training split (all of a 1M-row buffer took ~9 GB and ~100 s per epoch).
-        eval_idx = holdout_idx if n_holdout > 0 else train_idx[:max_holdout]
+        # Early stopping and the report score the holdout split, or, when there is none, at most SCORED_TRAIN_ROWS
+        # random rows of the training split (all of a 1M-row buffer took ~9 GB and ~100 s per epoch).
+        eval_idx = holdout_idx if n_holdout > 0 else train_idx[:SCORED_TRAIN_ROWS]
         eval_in = inputs[eval_idx].unsqueeze(0).expand(self.ensemble_size, -1, -1)
         eval_out = targets[eval_idx].unsqueeze(0).expand(self.ensemble_size, -1, -1)
 

@@ -118,7 +118,7 @@ class TrajectoryEvaluator:
             raise ValueError(f"propagation must be one of {PROPAGATIONS}, got {propagation!r}")
         if reward_fn is None and not ensemble.learn_reward:
             raise ValueError("A reward_fn is needed unless the ensemble learns the reward")
-        if isinstance(num_particles, bool) or not isinstance(num_particles, int) or num_particles < 1:
+        if isinstance(num_particles, bool) or not isinstance(num_particles, (int, np.integer)) or num_particles < 1:
             # 0 divided by zero at plan time; -5 passed the multiple-of-members check and planned with 5 particles.
             raise ValueError(f"num_particles must be an int >= 1, got {num_particles!r}")
         if propagation in ("ts1", "tsinf") and num_particles % ensemble.ensemble_size != 0:
@@ -129,7 +129,7 @@ class TrajectoryEvaluator:
         self.ensemble = ensemble
         self.reward_fn = reward_fn
         self.termination_fn = termination_fn
-        self.num_particles = num_particles
+        self.num_particles = int(num_particles)
         self.propagation = propagation
         self.dtype = dtype
         self.frozen_dims = list(frozen_dims) if frozen_dims else None
@@ -733,7 +733,11 @@ def make_optimizer(
         return ICEMOptimizer(population_size, num_elites, iterations, alpha=alpha, **kwargs)  # type: ignore[arg-type]
     if name == "random":
         if kwargs:  # as CEM and iCEM refuse an option they do not take (e.g. iCEM's beta left in optimizer_kwargs)
-            raise TypeError(f"optimizer='random' takes no optimizer_kwargs, got {sorted(kwargs)}")
+            raise TypeError(
+                f"optimizer='random' takes no optimizer_kwargs, got {sorted(kwargs)}. A model saved with them loads as "
+                "random shooting with PSMPC.load(path, optimizer='random', custom_objects={'policy_kwargs': {...the "
+                "saved policy_kwargs without 'optimizer_kwargs'...}})"
+            )
         return RandomShootingOptimizer(population_size)
     raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {name!r}")
 

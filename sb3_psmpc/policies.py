@@ -24,7 +24,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
 
-from sb3_psmpc.dynamics import MAX_FOLDED_INPUT_OFFSET, ProbabilisticEnsemble, moderate_change
+from sb3_psmpc.dynamics import MAX_FOLDED_INPUT_OFFSET, ProbabilisticEnsemble, hidden_widths, moderate_change
 from sb3_psmpc.planning import PROPAGATIONS, Planner, TrajectoryEvaluator, make_optimizer, make_terminal_cost
 from sb3_psmpc.rewards import ACTOR_FEATURES_NUMPY, resolve_actor_features
 
@@ -114,17 +114,6 @@ def save_policy_file(policy: BasePolicy, path: Any) -> None:
     )
     with open(path, "wb") as file:
         file.write(payload.getbuffer())
-
-
-def _hidden_widths(net_arch: Any, default: list[int], name: str) -> list[int]:
-    """``net_arch`` as a list of positive int widths: ``"64"`` iterated into [6, 4], ``[16.7]`` failed deep in
-    ``nn.Linear`` and ``[0]`` built a net that always predicts its bias."""
-    if net_arch is None:
-        return list(default)
-    widths = list(net_arch) if isinstance(net_arch, (list, tuple)) else None
-    if widths is None or not all(isinstance(w, (int, np.integer)) and not isinstance(w, bool) and w >= 1 for w in widths):
-        raise ValueError(f"{name} must be a list of positive int layer widths (e.g. [200, 200]), got {net_arch!r}")
-    return [int(w) for w in widths]
 
 
 def _observation_seed(obs: np.ndarray) -> int:
@@ -238,7 +227,7 @@ class MPCPolicy(BasePolicy):
         if deterministic_noise not in DETERMINISTIC_NOISES:
             raise ValueError(f"deterministic_noise must be one of {DETERMINISTIC_NOISES}, got {deterministic_noise!r}")
         self.deterministic_noise = deterministic_noise
-        self.net_arch = _hidden_widths(net_arch, [200, 200, 200, 200], "net_arch")
+        self.net_arch = hidden_widths(net_arch, [200, 200, 200, 200], "net_arch")
         self.activation = activation
         self.ensemble_size = ensemble_size
         self.learn_reward = learn_reward
@@ -666,7 +655,7 @@ class ActorPolicy(BasePolicy):
         activations = {"relu": th.nn.ReLU, "silu": th.nn.SiLU, "tanh": th.nn.Tanh, "elu": th.nn.ELU}
         if activation not in activations:
             raise ValueError(f"Unknown activation {activation!r}; choose one of {sorted(activations)}")
-        self.net_arch = _hidden_widths(net_arch, [256, 256], "The actor's net_arch (PSMPC's policy_kwargs actor_net_arch)")
+        self.net_arch = hidden_widths(net_arch, [256, 256], "The actor's net_arch (PSMPC's policy_kwargs actor_net_arch)")
         self.activation = activation
         self.learning_rate = learning_rate
         self.log_std_bounds = tuple(log_std_bounds)

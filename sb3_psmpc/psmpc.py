@@ -144,7 +144,7 @@ def _check_observation_space(space: spaces.Space) -> None:
 # The policy arguments PSMPC builds from its own, by the PSMPC argument that sets each where the names differ.
 _POLICY_KWARG_SOURCES = {
     "model_learning_rate": "learning_rate",
-    "actor_kwargs": "actor_learning_rate, and policy_kwargs' actor_net_arch / actor_features",
+    "actor_kwargs": "distill=True with actor_learning_rate, and policy_kwargs' actor_net_arch / actor_features",
 }
 
 
@@ -602,8 +602,8 @@ class PSMPC(BaseAlgorithm):
         )
         if self.relabel not in RELABEL_MODES:
             raise ValueError(f"relabel must be one of {RELABEL_MODES}, got {self.relabel!r}")
-        if not (isinstance(self.actor_learning_rate, (int, float)) and self.actor_learning_rate > 0):
-            raise ValueError(f"actor_learning_rate must be a number > 0, got {self.actor_learning_rate!r}")
+        if not (_is_number(self.actor_learning_rate) and self.actor_learning_rate > 0):
+            raise ValueError(f"actor_learning_rate must be a finite number > 0, got {self.actor_learning_rate!r}")
         if not callable(self.learning_rate) and not (_is_number(self.learning_rate) and self.learning_rate >= 0):
             # A schedule's values are checked by each refit (ProbabilisticEnsemble.fit).
             raise ValueError(f"learning_rate must be a finite number >= 0 or a schedule, got {self.learning_rate!r}")

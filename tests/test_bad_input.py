@@ -247,8 +247,9 @@ def test_distillation_without_any_label_or_rate_is_refused() -> None:
     with pytest.raises(ValueError, match="label_states_per_iter=0 with relabel='ensemble-mean' gives the actor no labels"):
         PSMPC("MlpPolicy", "Pendulum-v1", distill=True, label_states_per_iter=0)
     PSMPC("MlpPolicy", "Pendulum-v1", distill=True, label_states_per_iter=0, relabel="executed")  # labels as it acts
-    with pytest.raises(ValueError, match="actor_learning_rate must be a number > 0"):
-        PSMPC("MlpPolicy", "Pendulum-v1", distill=True, actor_learning_rate=0.0)
+    for rate in (0.0, float("inf")):  # inf failed at the actor's first fit, deep in torch
+        with pytest.raises(ValueError, match="actor_learning_rate must be a finite number > 0"):
+            PSMPC("MlpPolicy", "Pendulum-v1", distill=True, actor_learning_rate=rate)
 
 
 def test_a_model_file_and_an_actor_file_are_told_apart(tiny_kwargs, tmp_path) -> None:

@@ -314,8 +314,10 @@ def test_fit_refuses_mismatched_shapes_values_beyond_float32_and_bad_rates() -> 
         with pytest.raises(ValueError, match=match):
             ens.fit(*shapes, epochs=1)  # type: ignore[misc]
     huge = obs * 1e39  # finite in float64: the model's float32 copy was inf, then every weight NaN
-    with pytest.raises(ValueError, match="beyond float32's range"):
+    with pytest.raises(ValueError, match="obs hold values beyond the model's float32 range"):
         ens.fit(huge, act, huge + 1.0, rewards, epochs=1)
+    with pytest.raises(ValueError, match="hidden_sizes must be a list of positive int"):
+        ProbabilisticEnsemble(3, 2, hidden_sizes="64")  # type: ignore[arg-type]
     for learning_rate, weight_decay, match in (
         (np.nan, None, "learning_rate"),
         (-0.01, None, "learning_rate"),
@@ -333,6 +335,19 @@ def test_fit_refuses_mismatched_shapes_values_beyond_float32_and_bad_rates() -> 
     assert not ens.fitted
 
 
+def test_a_refused_fit_leaves_a_fitted_model_as_it_was() -> None:
+    obs, act, next_obs = _transitions(200)
+    ens = ProbabilisticEnsemble(3, 2, ensemble_size=2, hidden_sizes=(16,))
+    ens.fit(obs, act, next_obs, epochs=2)
+    before = {key: value.clone() for key, value in ens.state_dict().items()}
+    huge = obs.copy()
+    huge[0, 0] = 2e38  # within float32, beyond half its range (a normaliser difference can overflow)
+    with pytest.raises(ValueError, match="beyond the model's float32 range"):
+        ens.fit(huge, act, next_obs, epochs=1)
+    for key, value in ens.state_dict().items():
+        assert th.equal(value, before[key]), key  # the old check refitted the normalisers first
+
+
 def test_fit_takes_integer_observations_as_numbers() -> None:
     rng = np.random.default_rng(0)
     obs = rng.integers(1, 250, size=(200, 2)).astype(np.uint8)
@@ -348,7 +363,10 @@ def test_fit_takes_integer_observations_as_numbers() -> None:
     assert float(as_uint8.target_std.max()) < 1.5
 
 
-def test_without_a_holdout_early_stopping_scores_at_most_max_holdout_training_rows() -> None:
+def test_without_a_holdout_early_stopping_scores_a_bounded_sample_of_training_rows(monkeypatch) -> None:
+    import sb3_psmpc.dynamics
+
+    monkeypatch.setattr(sb3_psmpc.dynamics, "SCORED_TRAIN_ROWS", 30)
     obs, act, next_obs = _transitions(400)
     ens = ProbabilisticEnsemble(3, 2, ensemble_size=2, hidden_sizes=(16,))
     rows_seen: list[int] = []
@@ -359,10 +377,13 @@ def test_without_a_holdout_early_stopping_scores_at_most_max_holdout_training_ro
         return loss(inputs, targets, loss_type)
 
     ens.loss = recording_loss  # type: ignore[method-assign,assignment]
-    report = ens.fit(obs, act, next_obs, epochs=2, batch_size=16, holdout_ratio=0.0, max_holdout=30)
+    report = ens.fit(obs, act, next_obs, epochs=2, batch_size=16, holdout_ratio=0.0)
     assert report.n_holdout == 0
     # Minibatches of 16 and scores of 30 rows; the old code scored all 400 training rows every epoch.
     assert max(rows_seen) == 30 and 16 in rows_seen
+    # max_holdout=0 (no holdout) still trains and selects epochs on the training rows.
+    report = ProbabilisticEnsemble(3, 2, ensemble_size=2, hidden_sizes=(16,)).fit(obs, act, next_obs, epochs=8, max_holdout=0)
+    assert report.n_holdout == 0 and np.isfinite(report.holdout_mse) and max(report.best_epoch_per_member) > 0
 
 
 def test_an_mse_fit_reports_no_holdout_nll() -> None:

@@ -2,6 +2,7 @@ from __future__ import annotations
 
 import copy
 
+import numpy as np
 import pytest
 import torch as th
 
@@ -316,6 +317,8 @@ def test_particles_must_split_over_members() -> None:
     for count in (0, -3, 1.5):  # 0 and -3 pass the multiple test: 0 divided by zero at plan time, -3 planned with 3
         with pytest.raises(ValueError, match=f"num_particles must be an int >= 1, got {count}"):
             TrajectoryEvaluator(constant_ensemble(3), lambda o, a, n: o[:, 0], None, count, "tsinf")  # type: ignore[arg-type]
+    numpy_count = TrajectoryEvaluator(constant_ensemble(3), lambda o, a, n: o[:, 0], None, np.int64(6), "tsinf")  # type: ignore[arg-type]
+    assert numpy_count.num_particles == 6 and type(numpy_count.num_particles) is int  # as PSMPC's counts take them
 
 
 @pytest.mark.parametrize("n_envs", [1, 3])

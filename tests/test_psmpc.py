@@ -834,6 +834,12 @@ def test_planner_options_of_policy_kwargs_survive_save_load(tiny_kwargs, tmp_pat
     assert plain.policy.evaluator.risk_aversion == 0.0 and plain_optimizer.act_on == "elite-mean"
     # Only risk_aversion differs, and the plan with it differs: the option acts, the load does not undo it.
     assert not np.array_equal(plain.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
+    # Random shooting takes no optimizer_kwargs: the refusal's own fix loads the file as random shooting.
+    with pytest.raises(TypeError, match="custom_objects"):
+        PSMPC.load(path, optimizer="random")
+    without_options = {k: v for k, v in model.policy_kwargs.items() if k != "optimizer_kwargs"}
+    shooting = PSMPC.load(path, optimizer="random", custom_objects={"policy_kwargs": without_options})
+    assert type(shooting.policy.planner.optimizer).__name__ == "RandomShootingOptimizer"
 
 
 def test_policy_kwargs_that_psmpc_builds_itself_are_refused_not_silently_used(tiny_kwargs, tmp_path) -> None:
