@@ -112,6 +112,9 @@ def save_policy_file(policy: BasePolicy, path: Any) -> None:
     th.save(
         {"state_dict": policy.state_dict(), "data": policy._get_constructor_parameters()}, payload, pickle_module=cloudpickle
     )
+    if hasattr(path, "write"):  # a file object, as SB3's BasePolicy.save (th.save) and our load take
+        path.write(payload.getbuffer())
+        return
     with open(path, "wb") as file:
         file.write(payload.getbuffer())
 
@@ -288,7 +291,7 @@ class MPCPolicy(BasePolicy):
             ActorPolicy(observation_space, action_space, **self.actor_kwargs) if self.actor_kwargs is not None else None
         )
 
-    def save(self, path: str) -> None:
+    def save(self, path: str | os.PathLike[str] | io.IOBase) -> None:
         """SB3's ``save``, with a lambda ``reward_fn`` / ``termination_fn`` stored by value (``save_policy_file``)."""
         save_policy_file(self, path)
 
@@ -645,6 +648,9 @@ class ActorPolicy(BasePolicy):
     ) -> None:
         super().__init__(observation_space, action_space)
         assert isinstance(observation_space, spaces.Box) and isinstance(action_space, spaces.Box)
+        if len(action_space.shape) != 1 or not (np.isfinite(action_space.low).all() and np.isfinite(action_space.high).all()):
+            # The Gaussian is squashed into the bounds: unbounded dims gave NaN actions, a (2, 2) Box a shape error.
+            raise ValueError(f"The actor needs a bounded 1-D action Box, got {action_space}")
         fixed = np.flatnonzero(~(np.asarray(action_space.high) > np.asarray(action_space.low))).tolist()
         if fixed:
             # The Gaussian lives in actions rescaled to [-1, 1] by the bounds' range: a zero range has no such scale.
@@ -690,7 +696,7 @@ class ActorPolicy(BasePolicy):
         )
         return data
 
-    def save(self, path: str) -> None:
+    def save(self, path: str | os.PathLike[str] | io.IOBase) -> None:
         """SB3's ``save``; refuses, before writing anything, ``obs_features`` that pickle cannot store by reference."""
         if callable(self.obs_features):
             try:
@@ -747,7 +753,8 @@ class ActorPolicy(BasePolicy):
         """``log p(u | x)`` of env-scale actions ``u``, summed over action dims, shape ``(N,)``: the density of the
         Gaussian in actions rescaled to ``[-1, 1]``, so it differs from a density over env-scale actions by the
         constant ``sum(log((high - low) / 2))`` (the Eq. 7 NLL logged as ``train/actor_nll`` too; gradients agree)."""
-        if tuple(obs.shape) == (self.obs_dim,) and self.obs_dim > 1:  # one observation, as forward takes it
+        obs = th.as_tensor(obs, dtype=th.float32, device=self.device)  # as the action (and fit) are taken
+        if tuple(obs.shape) == (self.obs_dim,):  # one observation, as forward takes it (a batch of one is (1, obs_dim))
             one_action = th.as_tensor(action, dtype=th.float32, device=self.device).reshape(1, -1)
             return self._log_prob_of_inputs(self._inputs(obs[None]), self._action_batch(one_action, 1, "action"))[0]
         if obs.ndim != 2:
@@ -906,6 +913,13 @@ class ActorPolicy(BasePolicy):
             raise ValueError(f"fit() needs as many labels as states, and some: got {len(states)} and {len(labels)}")
         obs = th.as_tensor(states, dtype=th.float32, device=self.device)
         act = self._action_batch(labels, len(states), "labels")
+        for name, values in (("states", obs), ("labels", act)):
+            finite = th.isfinite(values.reshape(len(values), -1)).all(dim=1)
+            if not bool(finite.all()):
+                # Before anything changes: an inf state made the normaliser (then every action) NaN, and a NaN label
+                # failed in torch's Normal only after earlier minibatches had moved the weights.
+                bad_rows = th.nonzero(~finite).flatten()[:10].tolist()
+                raise ValueError(f"NaN or inf in the actor's {name} at rows {bad_rows}: refusing to fit on them")
         with th.no_grad():
             inputs = self._inputs(obs)
         std = inputs.std(dim=0) if len(inputs) > 1 else th.ones_like(inputs[0])

@@ -811,8 +811,16 @@ class PSMPC(BaseAlgorithm):
                     # not either (they would join that iteration's labels while young). Unset, D' keeps every label.
                     chunks = self.replay_buffer.label_chunks
                     chunks[-1] = chunks[-1]._replace(made_at=actor_fits - self.label_max_age)
-            else:
+            elif self.replay_buffer.label_chunks:
                 self.refit_actor("kept", fresh=True)
+            else:
+                # Loaded without its replay buffer, and the budget ended before this learn's first actor fit.
+                warnings.warn(
+                    "final_fresh_actor: D' holds no labels (the model was loaded without its replay buffer, and this "
+                    "learn ended before its first actor fit), so the actor is kept as loaded. Call "
+                    "model.load_replay_buffer(path) before learn() to refit it on the old labels",
+                    stacklevel=2,
+                )
             self._actor_fits = actor_fits
             self._dump_due = self._dump_due or log_interval is not None  # one row with the last refit's
         if self._dump_due:
@@ -1313,11 +1321,12 @@ class PSMPC(BaseAlgorithm):
         assert flat.shape[-1] == flat_size
         return flat if vectorized else flat[0]
 
-    def export_actor(self, path: str | pathlib.Path) -> None:
-        """Write the distilled actor alone as an SB3 policy file (``ActorPolicy.load(path)`` reads it)."""
+    def export_actor(self, path: str | pathlib.Path | io.IOBase) -> None:
+        """Write the distilled actor alone as an SB3 policy file (``ActorPolicy.load(path)`` reads it); ``path`` may be
+        a file object."""
         if self.policy.actor is None:
             raise ValueError("No actor to export: this model was built with distill=False")
-        self.policy.actor.save(str(path))
+        self.policy.actor.save(path)  # not str(path): a BytesIO became a file named "<_io.BytesIO object at ...>"
 
     def dump_logs(self) -> None:
         time_elapsed = max((time.time_ns() - self.start_time) / 1e9, sys.float_info.epsilon)

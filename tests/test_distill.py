@@ -949,3 +949,73 @@ def test_label_from_buffer_does_not_label_the_pending_actor_states_of_a_loaded_b
     states = loaded._states_to_label(np.random.default_rng(0))
     assert np.array_equal(states, loaded.replay_buffer.sample_states(6, np.random.default_rng(0)))  # drawn from D'
     assert sum(tuple(state.round(6)) in pending for state in states) < 6
+
+
+def test_a_refused_actor_fit_leaves_the_actor_as_it_was() -> None:
+    th.manual_seed(0)
+    rng = np.random.default_rng(0)
+    actor = ActorPolicy(OBS, ACT, net_arch=[16])
+    states = rng.uniform(-2, 2, size=(64, 3)).astype(np.float32)
+    actor.fit(states, known_controller(states), epochs=2, batch_size=16)
+    before = {key: value.clone() for key, value in actor.state_dict().items()}
+    bad_states, bad_labels = states.copy(), known_controller(states)
+    bad_states[5, 1] = np.inf  # made the normaliser, then every action, NaN
+    bad_labels[60, 0] = np.nan  # in the last minibatch: torch's Normal raised after earlier steps moved the weights
+    for fit_states, fit_labels, match in (
+        (bad_states, known_controller(states), r"states at rows \[5\]"),
+        (states, bad_labels, r"labels at rows \[60\]"),
+    ):
+        with pytest.raises(ValueError, match=rf"NaN or inf in the actor's {match}"):
+            actor.fit(fit_states, fit_labels, epochs=1, batch_size=16)
+        for key, value in actor.state_dict().items():
+            assert th.equal(value, before[key]), key
+
+
+def test_log_prob_takes_what_fit_takes_and_one_observation_of_one_dim() -> None:
+    actor = ActorPolicy(OBS, ACT, net_arch=[16])
+    obs = np.array([[0.5, -0.2, 0.1], [0.0, 1.0, -1.0]])
+    action = np.array([[0.3, -1.0], [1.5, 0.0]], dtype=np.float32)
+    reference = actor.log_prob(th.as_tensor(obs, dtype=th.float32), th.as_tensor(action))
+    # float64 and NumPy observations failed in the first matmul.
+    th.testing.assert_close(actor.log_prob(th.as_tensor(obs), th.as_tensor(action)), reference)
+    th.testing.assert_close(actor.log_prob(obs, action), reference)  # type: ignore[arg-type]
+    one_dim = ActorPolicy(spaces.Box(-1.0, 1.0, (1,), np.float32), spaces.Box(-1.0, 1.0, (1,), np.float32), net_arch=[8])
+    one = one_dim.log_prob(th.tensor([0.2]), th.tensor([0.5]))  # refused: "(N, 1) observations (or one of shape (1,))"
+    th.testing.assert_close(one, one_dim.log_prob(th.tensor([[0.2]]), th.tensor([[0.5]]))[0])
+
+
+@pytest.mark.parametrize(
+    "action_space", [spaces.Box(-np.inf, np.inf, (2,), np.float32), spaces.Box(-1.0, 1.0, (2, 2), np.float32)]
+)
+def test_the_actor_refuses_an_unbounded_or_multidimensional_action_box(action_space: spaces.Box) -> None:
+    # The unbounded Box gave NaN actions, the (2, 2) one a broadcasting error at predict.
+    with pytest.raises(ValueError, match="The actor needs a bounded 1-D action Box"):
+        ActorPolicy(OBS, action_space)
+
+
+def test_an_actor_saves_to_and_exports_into_a_file_object(distilled, tmp_path, monkeypatch) -> None:
+    import io
+
+    monkeypatch.chdir(tmp_path)
+    obs = np.array([0.5, 0.5, 0.1], dtype=np.float32)
+    stream = io.BytesIO()
+    distilled.export_actor(stream)  # wrote a file named "<_io.BytesIO object at ...>"
+    assert list(tmp_path.iterdir()) == []
+    stream.seek(0)
+    alone = ActorPolicy.load(stream)
+    np.testing.assert_array_equal(
+        alone.predict(obs, deterministic=True)[0], distilled.actor.predict(obs, deterministic=True)[0]
+    )
+
+
+def test_final_fresh_actor_without_labels_warns_and_keeps_the_loaded_actor(distilled, tmp_path) -> None:
+    distilled.save(tmp_path / "model")
+    loaded = PSMPC.load(tmp_path / "model", env="Pendulum-v1", final_fresh_actor=True)  # no replay buffer: D' is empty
+    actor = loaded.actor
+    assert actor is not None
+    before = {key: value.clone() for key, value in actor.state_dict().items()}
+    with pytest.warns(UserWarning, match="final_fresh_actor: D' holds no labels"):
+        loaded.learn(100, reset_num_timesteps=False)  # ends before its first actor fit; it raised after the budget
+    assert loaded.num_timesteps == distilled.num_timesteps + 100
+    for key, value in actor.state_dict().items():
+        assert th.equal(value, before[key]), key
