@@ -118,6 +118,11 @@ class PlanningWeights:
             raw_logvar.add_(self.logvar_shift)
 
 
+def is_count(value: Any, least: int) -> bool:
+    """Whether ``value`` is an int (not a bool; numpy ints too) of at least ``least``."""
+    return not isinstance(value, bool) and isinstance(value, (int, np.integer)) and bool(value >= least)
+
+
 def check_fit_options(
     loss_type: str,
     selection: str,
@@ -135,7 +140,7 @@ def check_fit_options(
         raise ValueError(f"{selection_name}='nll' needs {loss_name}='nll': an MSE fit trains no variance to score with")
     if not 0.0 <= holdout_ratio < 1.0:
         raise ValueError(f"holdout_ratio must be in [0, 1) (transitions must be left to train on), got {holdout_ratio}")
-    if isinstance(patience, bool) or not isinstance(patience, (int, np.integer)) or patience < 1:
+    if not is_count(patience, 1):
         raise ValueError(f"patience must be an int >= 1 (epochs without improvement before stopping), got {patience!r}")
 
 
@@ -150,7 +155,7 @@ def hidden_widths(widths: Any, default: list[int], name: str) -> list[int]:
     if widths is None:
         return list(default)
     listed = list(widths) if isinstance(widths, (list, tuple)) else None
-    if listed is None or not all(isinstance(w, (int, np.integer)) and not isinstance(w, bool) and w >= 1 for w in listed):
+    if listed is None or not all(is_count(w, 1) for w in listed):
         raise ValueError(f"{name} must be a list of positive int layer widths (e.g. [200, 200]), got {widths!r}")
     return [int(w) for w in listed]
 
@@ -543,10 +548,8 @@ class ProbabilisticEnsemble(nn.Module):
         """
         check_fit_options(loss_type, selection, holdout_ratio, patience)
         for name, count, least in (("epochs", epochs, 0), ("batch_size", batch_size, 1), ("max_holdout", max_holdout, 0)):
-            if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or count < least:
-                raise ValueError(
-                    f"{name} must be an int >= {least}, got {count!r}"
-                )  # batch_size=-1 or epochs=-1 trained on nothing
+            if not is_count(count, least):  # batch_size=-1 or epochs=-1 trained on nothing
+                raise ValueError(f"{name} must be an int >= {least}, got {count!r}")
         for name, value in (("learning_rate", learning_rate), ("weight_decay", weight_decay)):
             # Written into the optimizer's settings, which Adam checks only when built: NaN made the bounds NaN.
             if value is not None and not (math.isfinite(value) and value >= 0.0):

@@ -26,7 +26,7 @@ import torch as th
 from torch import nn
 
 from sb3_psmpc.control.lqr import dlqr
-from sb3_psmpc.dynamics import PlanningWeights, ProbabilisticEnsemble
+from sb3_psmpc.dynamics import PlanningWeights, ProbabilisticEnsemble, is_count
 from sb3_psmpc.rewards import resolve_named
 
 __all__ = [
@@ -118,7 +118,7 @@ class TrajectoryEvaluator:
             raise ValueError(f"propagation must be one of {PROPAGATIONS}, got {propagation!r}")
         if reward_fn is None and not ensemble.learn_reward:
             raise ValueError("A reward_fn is needed unless the ensemble learns the reward")
-        if isinstance(num_particles, bool) or not isinstance(num_particles, (int, np.integer)) or num_particles < 1:
+        if not is_count(num_particles, 1):
             # 0 divided by zero at plan time; -5 passed the multiple-of-members check and planned with 5 particles.
             raise ValueError(f"num_particles must be an int >= 1, got {num_particles!r}")
         if propagation in ("ts1", "tsinf") and num_particles % ensemble.ensemble_size != 0:

@@ -32,7 +32,7 @@ from stable_baselines3.common.utils import is_vectorized_observation, safe_mean
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_psmpc.buffers import LabelChunk, TransitionBuffer, Transitions
-from sb3_psmpc.dynamics import MIN_FIT_TRANSITIONS, check_fit_options
+from sb3_psmpc.dynamics import MIN_FIT_TRANSITIONS, check_fit_options, is_count
 from sb3_psmpc.planning import cpu_has_native_bf16, resolve_terminal_cost
 from sb3_psmpc.policies import EXPLORATIONS, LABEL_WARM_STARTS, ActorPolicy, MPCPolicy, PlanState, zip_member_names
 from sb3_psmpc.rewards import (
@@ -81,11 +81,6 @@ def _flatten_goal_env(env: Any) -> tuple[gym.Env | None, Any]:
     if isinstance(env, VecEnv) and is_goal_space(env.observation_space):
         raise ValueError(_GOAL_VEC_ENV)
     return None, env
-
-
-def _is_count(value: Any, least: int) -> bool:
-    """Whether ``value`` is an int (not a bool) of at least ``least``."""
-    return not isinstance(value, bool) and isinstance(value, (int, np.integer)) and bool(value >= least)
 
 
 def _is_number(value: object) -> bool:
@@ -583,9 +578,9 @@ class PSMPC(BaseAlgorithm):
         """The constructor's checks of its settings, run again by ``_setup_model``, which :meth:`load` calls after
         writing its keyword arguments: a value the constructor refuses (``label_max_age=0``, ``actor_epochs=0``, ...)
         must not slip in through ``load``."""
-        if not _is_count(self.train_freq, 1):
+        if not is_count(self.train_freq, 1):
             raise ValueError(f"train_freq counts episodes between refits and must be an int >= 1, got {self.train_freq!r}")
-        if not _is_count(self.learning_starts, 0):
+        if not is_count(self.learning_starts, 0):
             raise ValueError(
                 f"learning_starts must be an int >= 0 (random env steps before planning), got {self.learning_starts!r}"
             )
@@ -593,7 +588,7 @@ class PSMPC(BaseAlgorithm):
             value = getattr(self, name)
             if name == "label_max_age" and value is None:
                 continue  # labels never age
-            if not _is_count(value, least):
+            if not is_count(value, least):
                 raise ValueError(f"{name} must be an int >= {least}, got {value!r}")
         if self.exploration not in EXPLORATIONS:
             raise ValueError(f"exploration must be one of {EXPLORATIONS}, got {self.exploration!r}")
