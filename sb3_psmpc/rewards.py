@@ -159,7 +159,8 @@ def hopper_termination(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -
     # cannot fire here (nor, with realistic dynamics, in the env).
     z, angle = next_obs[..., 0], next_obs[..., 1]
     state_ok = ((next_obs[..., 1:] > -100.0) & (next_obs[..., 1:] < 100.0)).all(dim=-1)
-    healthy = state_ok & (z > 0.7) & (angle > -0.2) & (angle < 0.2)
+    # healthy_z_range is (0.7, inf), open at both ends: a diverged model rollout at z = inf is not healthy.
+    healthy = state_ok & (z > 0.7) & (z < float("inf")) & (angle > -0.2) & (angle < 0.2)
     return ~healthy
 
 
@@ -331,7 +332,41 @@ def register_reward(
     :param env_kwargs: the env's constructor arguments the functions assume at their registered values: ``PSMPC``
         does not use them for an env made with another value of one of these
     """
+    if isinstance(env_kwargs, str) or not all(isinstance(name, str) for name in env_kwargs):
+        # tuple("ctrl_cost_weight") would be its letters, none of them a setting: the check would never fire.
+        raise TypeError(f"register_reward: env_kwargs must be a tuple of argument names, got {env_kwargs!r}")
+    assumed = _assumed_settings(env_id)
+    unknown = [name for name in env_kwargs if assumed is not None and name not in assumed]
+    if unknown:
+        raise ValueError(
+            f"register_reward: env_kwargs {unknown} are neither constructor arguments with a default of {env_id!r}'s "
+            "env nor set by its registration, so an env's setting of them could never be compared (misspelt?)"
+        )
     REWARD_SPECS[env_id] = RewardSpec(reward_fn, termination_fn, note or "registered by user", exact, tuple(env_kwargs))
+
+
+def _assumed_settings(env_id: str | None) -> dict[str, Any] | None:
+    """The settings a registered ``env_id`` is made with unless told otherwise: its creator's defaults, overridden by
+    its registration's kwargs; ``None`` when the id is not registered in this process (a ``SubprocVecEnv`` worker's)."""
+    import inspect
+
+    import gymnasium as gym
+    from gymnasium.envs.registration import load_env_creator
+
+    if env_id is None:
+        return None
+    try:
+        registered = gym.spec(env_id)
+    except gym.error.Error:
+        return None
+    entry_point = registered.entry_point
+    creator = load_env_creator(entry_point) if isinstance(entry_point, str) else entry_point
+    try:
+        parameters = inspect.signature(creator).parameters  # type: ignore[arg-type]
+    except (TypeError, ValueError):  # a creator without a signature: only the registered kwargs are known
+        parameters = {}  # type: ignore[assignment]
+    defaults = {name: p.default for name, p in parameters.items() if p.default is not inspect.Parameter.empty}
+    return {**defaults, **registered.kwargs}
 
 
 def get_reward_spec(env_id: str | None) -> RewardSpec | None:
@@ -358,22 +393,9 @@ def changed_reward_kwargs(env_spec: Any) -> dict[str, Any]:
     made_with = getattr(env_spec, "kwargs", None) or {}
     if spec is None or not spec.env_kwargs or not any(name in made_with for name in spec.env_kwargs):
         return {}
-    import inspect
-
-    import gymnasium as gym
-    from gymnasium.envs.registration import load_env_creator
-
-    try:
-        registered = gym.spec(env_id)  # type: ignore[arg-type]
-    except gym.error.Error:  # registered in SubprocVecEnv workers only: the first fit's check of the rewards is left
+    assumed = _assumed_settings(env_id)
+    if assumed is None:  # registered in SubprocVecEnv workers only: the first fit's check of the rewards is left
         return {}
-    creator = load_env_creator(registered.entry_point) if isinstance(registered.entry_point, str) else registered.entry_point
-    try:
-        parameters = inspect.signature(creator).parameters  # type: ignore[arg-type]
-    except (TypeError, ValueError):  # a creator without a signature: only the registered kwargs are known
-        parameters = {}  # type: ignore[assignment]
-    defaults = {name: p.default for name, p in parameters.items() if p.default is not inspect.Parameter.empty}
-    assumed = {**defaults, **registered.kwargs}
     # A setting without a known default (a factory's **kwargs) is left to the first fit's check of the rewards.
     return {
         name: made_with[name]

@@ -273,3 +273,32 @@ def test_the_arm_reward_has_gradients_after_a_plan_evaluated_it_in_inference_mod
     assert next_obs.grad is not None and float(next_obs.grad.abs().sum()) > 0.0
     with torch.inference_mode():  # and planning still works after the gradient
         assert arm_reward(torch.zeros(2, ARM_OBS_DIM), torch.zeros(2, 7), torch.zeros(2, ARM_OBS_DIM)).shape == (2,)
+
+
+@pytest.mark.parametrize("env_id", [ARM_REACH_ID, POINT_MASS_ID])
+def test_an_action_of_the_wrong_shape_is_refused_not_broadcast(env_id: str) -> None:
+    # np.clip broadcast a (1,) action onto every actuator before MuJoCo's shape check could see it.
+    env = gym.make(env_id)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"Action dimension mismatch: expected shape \(\d,\), got \(1,\)"):
+        env.unwrapped.step(np.array([0.5], dtype=np.float32))
+    env.close()
+
+
+def test_a_users_reward_registered_for_our_env_id_is_kept_when_the_envs_are_imported() -> None:
+    # sb3_psmpc.envs registered its built-in rewards on import over the user's own, and PSMPC imports it.
+    import subprocess
+    import sys
+
+    script = (
+        "import torch\n"
+        "from sb3_psmpc import register_reward\n"
+        "def mine(obs, action, next_obs):\n"
+        "    return torch.zeros(obs.shape[:-1])\n"
+        f"register_reward({POINT_MASS_ID!r}, mine)\n"
+        "import sb3_psmpc.envs\n"
+        "from sb3_psmpc.rewards import REWARD_SPECS\n"
+        f"print(REWARD_SPECS[{POINT_MASS_ID!r}].reward_fn.__name__)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "mine"

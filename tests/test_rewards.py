@@ -224,3 +224,30 @@ def test_changed_reward_kwargs_of_an_id_registered_elsewhere_leaves_the_check_to
 
     monkeypatch.setitem(REWARD_SPECS, "OnlyInWorkers-v0", RewardSpec(pendulum_reward, env_kwargs=("weight",)))
     assert changed_reward_kwargs(SimpleNamespace(id="OnlyInWorkers-v0", kwargs={"weight": 2.0})) == {}
+
+
+def test_register_reward_refuses_env_kwargs_that_could_never_be_compared(monkeypatch) -> None:
+    # A string became its letters and a misspelt name was skipped: an env made with another ctrl_cost_weight was
+    # then planned with the registered reward, without a word.
+    from sb3_psmpc.rewards import half_cheetah_reward, register_reward
+
+    monkeypatch.setitem(REWARD_SPECS, "HalfCheetah-v5", REWARD_SPECS["HalfCheetah-v5"])
+    with pytest.raises(TypeError, match="tuple of argument names"):
+        register_reward("HalfCheetah-v5", half_cheetah_reward, env_kwargs="ctrl_cost_weight")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=r"\['ctrl_cost_weigth'\].*misspelt"):
+        register_reward("HalfCheetah-v5", half_cheetah_reward, env_kwargs=("ctrl_cost_weigth",))
+    register_reward("HalfCheetah-v5", half_cheetah_reward, env_kwargs=("ctrl_cost_weight",))
+    made = gym.make("HalfCheetah-v5", ctrl_cost_weight=0.5)
+    assert changed_reward_kwargs(made.spec) == {"ctrl_cost_weight": 0.5}
+    made.close()
+
+
+def test_hopper_at_infinite_height_is_terminal_as_in_the_env() -> None:
+    # healthy_z_range is (0.7, inf), open: a diverged rollout at z = inf earned +1 and lived on.
+    spec = REWARD_SPECS["Hopper-v5"]
+    assert spec.termination_fn is not None
+    next_obs = th.zeros(2, 11)
+    next_obs[:, 0] = th.tensor([1.2, float("inf")])
+    obs, action = th.zeros(2, 11), th.zeros(2, 3)
+    assert spec.termination_fn(obs, action, next_obs).tolist() == [False, True]
+    assert spec.reward_fn(obs, action, next_obs)[1] == 0.0

@@ -48,19 +48,23 @@ _register()
 
 
 def _register_rewards() -> None:
-    # Our envs' rewards are exact batched torch functions: tell the planner about them by env id.
-    from sb3_psmpc.rewards import register_actor_features, register_reward
+    # Our envs' rewards are exact batched torch functions: tell the planner about them by env id. A user's own
+    # register_reward for one of these ids, made before this module was first imported, is kept, not replaced.
+    from sb3_psmpc.rewards import ACTOR_FEATURES, REWARD_SPECS, register_actor_features, register_reward
 
-    register_reward(
-        ARM_REACH_ID,
-        arm_reward,
-        None,
-        "exact: batched forward kinematics in torch",
-        exact=True,
-        env_kwargs=("ctrl_cost_weight",),
-    )
-    register_reward(POINT_MASS_ID, point_mass_reward, None, "exact", exact=True, env_kwargs=("ctrl_cost_weight",))
-    register_actor_features("arm_fingertip_to_goal", arm_fingertip_to_goal, arm_fingertip_to_goal_numpy)
+    if ARM_REACH_ID not in REWARD_SPECS:
+        register_reward(
+            ARM_REACH_ID,
+            arm_reward,
+            None,
+            "exact: batched forward kinematics in torch",
+            exact=True,
+            env_kwargs=("ctrl_cost_weight",),
+        )
+    if POINT_MASS_ID not in REWARD_SPECS:
+        register_reward(POINT_MASS_ID, point_mass_reward, None, "exact", exact=True, env_kwargs=("ctrl_cost_weight",))
+    if "arm_fingertip_to_goal" not in ACTOR_FEATURES:
+        register_actor_features("arm_fingertip_to_goal", arm_fingertip_to_goal, arm_fingertip_to_goal_numpy)
 
 
 _register_rewards()

@@ -10,6 +10,7 @@ from gymnasium import spaces, utils
 from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 from numpy.typing import NDArray
 
+from sb3_psmpc.envs.actions import clipped_action
 from sb3_psmpc.envs.arm_model import ARM_FRAME_SKIP, ARM_JOINTS, ARM_TIMESTEP, ARM_XML_PATH
 from sb3_psmpc.envs.kinematics import ARM_CTRL_COST_WEIGHT, ARM_OBS_DIM
 
@@ -89,14 +90,14 @@ class Arm7DoFReachEnv(MujocoEnv, utils.EzPickle):
         return np.concatenate([self._goal, self.data.qpos, self.data.qvel]).astype(np.float64)
 
     def step(self, action: NDArray[np.float32]) -> tuple[NDArray[np.float64], np.float64, bool, bool, dict[str, np.float64]]:
-        action = np.clip(np.asarray(action, dtype=np.float64), self._ctrl_low, self._ctrl_high)
-        self.do_simulation(action, self.frame_skip)
+        ctrl = clipped_action(action, self._ctrl_low, self._ctrl_high)
+        self.do_simulation(ctrl, self.frame_skip)
         # mj_step computes positions *before* integrating, so site_xpos would lag one physics step
         # behind qpos; refresh it so the reward is g(x_{t+1}), matching arm_reward on next_obs.
         mujoco.mj_kinematics(self.model, self.data)
         ee = self.data.site_xpos[self._ee_site]
         dist_sq = np.float64(np.sum((ee - self._goal) ** 2))
-        ctrl_cost = np.float64(self._ctrl_cost_weight * np.sum(action**2))
+        ctrl_cost = np.float64(self._ctrl_cost_weight * np.sum(ctrl**2))
         reward = -(dist_sq + ctrl_cost)
         info = {"distance": np.sqrt(dist_sq), "ctrl_cost": ctrl_cost}
         if self.render_mode == "human":

@@ -13,6 +13,7 @@ from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 from numpy.typing import NDArray
 
 from sb3_psmpc.control.linear_sysid import zoh_discretize
+from sb3_psmpc.envs.actions import clipped_action
 
 __all__ = [
     "POINT_MASS_CTRL_COST_WEIGHT",
@@ -129,10 +130,10 @@ class PointMassEnv(MujocoEnv, utils.EzPickle):
         return super().reset(seed=seed, options=options)
 
     def step(self, action: NDArray[np.float32]) -> tuple[NDArray[np.float64], np.float64, bool, bool, dict[str, np.float64]]:
-        action = np.clip(np.asarray(action, dtype=np.float64), self._ctrl_low, self._ctrl_high)
-        self.do_simulation(action, self.frame_skip)
+        ctrl = clipped_action(action, self._ctrl_low, self._ctrl_high)
+        self.do_simulation(ctrl, self.frame_skip)
         dist_sq = np.float64(np.sum((self.data.qpos - self._target) ** 2))
-        ctrl_cost = np.float64(self._ctrl_cost_weight * np.sum(action**2))
+        ctrl_cost = np.float64(self._ctrl_cost_weight * np.sum(ctrl**2))
         info = {"distance": np.sqrt(dist_sq), "ctrl_cost": ctrl_cost}
         if self.render_mode == "human":
             self.render()
