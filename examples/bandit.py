@@ -303,6 +303,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ):
         if value < 1:
             parser.error(f"{flag} must be >= 1, got {value}")
+    if args.members < 2:  # one member has no disagreement: std 0 everywhere, so UCB and Thompson stop exploring
+        parser.error(f"--members must be >= 2 (the ensemble's std is its epistemic uncertainty), got {args.members}")
     if not np.isfinite(args.kappa):
         parser.error(f"--kappa must be finite, got {args.kappa}")
 

@@ -33,7 +33,8 @@ def export_onnx(actor: ActorPolicy, path: str) -> float:
     import onnx
     from onnx.reference import ReferenceEvaluator
 
-    module = DeterministicActor(actor).eval()
+    # On the CPU: the example inputs and the comparison below are CPU tensors, and an actor loaded on CUDA failed.
+    module = DeterministicActor(actor.to("cpu")).eval()
     assert actor.observation_space.shape is not None  # a Box: ActorPolicy takes no other space
     obs_dim = actor.observation_space.shape[0]
     example = th.zeros(1, obs_dim)
@@ -62,7 +63,7 @@ def main() -> None:
     model.learn(args.steps)
     actor_path = os.path.join(args.out, "actor.pt")
     model.export_actor(actor_path)
-    actor = ActorPolicy.load(actor_path)
+    actor = ActorPolicy.load(actor_path, device="cpu")
     error = export_onnx(actor, os.path.join(args.out, "actor.onnx"))
     print(f"exported {actor_path} and actor.onnx; max |onnx - torch| = {error:.2e}")
     assert error < 1e-5, "ONNX output differs from torch"

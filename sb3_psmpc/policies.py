@@ -24,7 +24,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
 
-from sb3_psmpc.dynamics import MAX_FOLDED_INPUT_OFFSET, ProbabilisticEnsemble, hidden_widths, moderate_change
+from sb3_psmpc.dynamics import MAX_FOLDED_INPUT_OFFSET, ProbabilisticEnsemble, hidden_widths, is_count, moderate_change
 from sb3_psmpc.planning import PROPAGATIONS, Planner, TrajectoryEvaluator, make_optimizer, make_terminal_cost
 from sb3_psmpc.rewards import ACTOR_FEATURES_NUMPY, resolve_actor_features
 
@@ -747,7 +747,10 @@ class ActorPolicy(BasePolicy):
         return 2.0 * (action - self.action_low) / (self.action_high - self.action_low) - 1.0
 
     def _from_unit(self, unit: th.Tensor) -> th.Tensor:
-        return self.action_low + (unit.clamp(-1.0, 1.0) + 1.0) * (self.action_high - self.action_low) / 2.0
+        action = self.action_low + (unit.clamp(-1.0, 1.0) + 1.0) * (self.action_high - self.action_low) / 2.0
+        # Rounded, a saturated unit action landed one float32 step beyond high (0.70000005 for 0.7): clamped again,
+        # in ops that ONNX export takes, so forward (what is exported) keeps the bounds predict keeps.
+        return th.minimum(th.maximum(action, self.action_low), self.action_high)
 
     def log_prob(self, obs: th.Tensor, action: th.Tensor) -> th.Tensor:
         """``log p(u | x)`` of env-scale actions ``u``, summed over action dims, shape ``(N,)``: the density of the
@@ -911,6 +914,8 @@ class ActorPolicy(BasePolicy):
         """
         if len(states) != len(labels) or len(states) == 0:
             raise ValueError(f"fit() needs as many labels as states, and some: got {len(states)} and {len(labels)}")
+        if not (is_count(epochs, 1) and is_count(batch_size, 1)):  # batch_size -1 trained nothing and returned NLL 0
+            raise ValueError(f"fit() needs epochs and batch_size ints >= 1, got epochs={epochs!r}, batch_size={batch_size!r}")
         obs = th.as_tensor(states, dtype=th.float32, device=self.device)
         act = self._action_batch(labels, len(states), "labels")
         for name, values in (("states", obs), ("labels", act)):

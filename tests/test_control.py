@@ -77,6 +77,44 @@ def test_sysid_ridge_and_validation() -> None:
             fit_linear_dynamics(x, u, x_next, ridge=ridge)
 
 
+def test_sysid_refuses_closed_loop_data_that_is_rank_deficient_up_to_float32_rounding() -> None:
+    # u = -K x logged as float32 passed matrix_rank's ~1e-13 tolerance, and least squares returned a B' off by
+    # ~1e3 for a B' of ~0.1, without a word. Exploration noise on the actions makes the same data identifiable.
+    a_c = np.zeros((4, 4))
+    a_c[:2, 2:], a_c[2:, 2:] = np.eye(2), -np.eye(2)
+    b_c = np.zeros((4, 2))
+    b_c[2:] = 2.0 * np.eye(2)
+    a, b = zoh_discretize(a_c, b_c, 0.05)
+    gain, _ = dlqr(a, b, np.diag([10.0, 10.0, 1.0, 1.0]), 0.1 * np.eye(2))
+    rng = np.random.default_rng(0)
+
+    def closed_loop(action_noise: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        xs, us, ys = [], [], []
+        for _ in range(20):
+            x = rng.uniform(-1.0, 1.0, 4)
+            for _ in range(100):
+                u = (-gain @ x + action_noise * rng.standard_normal(2)).astype(np.float32).astype(np.float64)
+                y = a @ x + b @ u + 1e-3 * rng.standard_normal(4)
+                xs.append(x)
+                us.append(u)
+                ys.append(y)
+                x = y
+        return np.array(xs), np.array(us), np.array(ys)
+
+    with pytest.raises(ValueError, match="persistently exciting.*nearly so"):
+        fit_linear_dynamics(*closed_loop(0.0))
+    a_fit, b_fit = fit_linear_dynamics(*closed_loop(0.1))
+    assert np.abs(a_fit - a).max() < 0.05 and np.abs(b_fit - b).max() < 0.05
+
+
+def test_zoh_and_expm_refuse_nan_and_a_step_that_is_not_positive() -> None:
+    for dt in (np.nan, np.inf, 0.0, -0.05):
+        with pytest.raises(ValueError, match="dt must be finite and > 0"):
+            zoh_discretize([[0.0]], [[1.0]], dt)
+    with pytest.raises(ValueError, match="NaN or inf"):
+        expm([[np.inf]])
+
+
 def test_expm_and_zoh_against_closed_forms() -> None:
     w, t = 2.0, 0.7
     np.testing.assert_allclose(
@@ -317,4 +355,7 @@ def test_bandit_example_refuses_empty_runs_before_any_work(tmp_path: Path, capsy
         with pytest.raises(SystemExit):
             example.main(["--out", str(tmp_path / "fig2.png"), flag, "0"])
         assert f"{flag} must be >= 1" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        example.main(["--out", str(tmp_path / "fig2.png"), "--members", "1"])
+    assert "--members must be >= 2" in capsys.readouterr().err
     assert not (tmp_path / "fig2.png").exists()  # refused before the figure's fits

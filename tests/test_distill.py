@@ -88,6 +88,8 @@ def test_the_actors_numpy_path_stays_inside_asymmetric_bounds_when_saturated() -
     for trial in range(200):
         low = np.float32(rng.uniform(-3, 3))
         high = np.float32(low + rng.uniform(0.01, 5))
+        if trial == 0:  # in float32, -2 + (0.7 - -2) is 0.70000005
+            low, high = np.float32(-2.0), np.float32(0.7)
         space = spaces.Box(np.array([low]), np.array([high]), dtype=np.float32)
         actor = ActorPolicy(spaces.Box(-1, 1, (2,), np.float32), space, net_arch=[4])
         with th.no_grad():
@@ -95,6 +97,22 @@ def test_the_actors_numpy_path_stays_inside_asymmetric_bounds_when_saturated() -
             actor.head.bias[0] = 50.0 if trial % 2 == 0 else -50.0
         action = actor.predict(np.zeros(2, np.float32), deterministic=True)[0]
         assert space.contains(action), (low, high, action)
+        # forward, what ONNX exports, keeps the bounds too (it ended one float32 step past high), sampling as well.
+        with th.no_grad():
+            for deterministic in (True, False):
+                exported = actor(th.zeros(1, 2), deterministic=deterministic).numpy()[0]
+                assert space.contains(exported), (low, high, exported, deterministic)
+
+
+def test_actor_fit_refuses_counts_that_train_nothing_before_anything_changes() -> None:
+    # batch_size=-1 trained nothing and returned an NLL of 0; batch_size=0 raised in range() after the normaliser moved.
+    actor = ActorPolicy(spaces.Box(-1, 1, (2,), np.float32), spaces.Box(-1, 1, (1,), np.float32), net_arch=[4])
+    before = [p.clone() for p in actor.state_dict().values()]
+    states, labels = np.random.default_rng(0).normal(size=(8, 2)) * 5.0, np.zeros((8, 1))
+    for epochs, batch_size in ((1, -1), (1, 0), (0, 4), (1, 2.0)):
+        with pytest.raises(ValueError, match="epochs and batch_size ints >= 1"):
+            actor.fit(states, labels, epochs=epochs, batch_size=batch_size)  # type: ignore[arg-type]
+    assert all(th.equal(a, b) for a, b in zip(before, actor.state_dict().values()))
 
 
 def test_actor_saves_and_loads_alone(tmp_path) -> None:

@@ -48,8 +48,19 @@ def fit_linear_dynamics(
         k = z.shape[1]
         z = np.concatenate([z, np.sqrt(ridge) * np.eye(k)], axis=0)
         y = np.concatenate([y, np.zeros((k, n))], axis=0)
-    elif np.linalg.matrix_rank(z) < z.shape[1]:
-        raise ValueError("data is not persistently exciting: [x, u] is rank deficient; use ridge > 0 or more varied data")
+    else:
+        # matrix_rank's default tolerance (~1e-13 relative) passed data logged under feedback u = -K x, whose [x, u]
+        # is rank deficient up to the float32 rounding of the stored actions, and least squares then returned
+        # entries of ~1e4 for a B' of ~0.1. With unit-norm columns (so units do not matter), a singular value
+        # below sqrt(eps) of the largest leaves half the digits of the fit to noise: refused as well.
+        norms = np.linalg.norm(z, axis=0)
+        singular = np.linalg.svd(z / np.where(norms > 0.0, norms, 1.0), compute_uv=False) if norms.all() else np.zeros(1)
+        if singular[-1] < np.sqrt(np.finfo(np.float64).eps) * singular[0]:
+            raise ValueError(
+                "data is not persistently exciting: [x, u] is rank deficient or nearly so "
+                f"(smallest / largest singular value of its unit-norm columns {singular[-1] / singular[0]:.1e}); "
+                "use ridge > 0 or more varied data (e.g. exploration noise added to the actions)"
+            )
     w, *_ = np.linalg.lstsq(z, y, rcond=None)  # z @ w ~ y, so w = [A' B']^T
     return w[:n].T.copy(), w[n:].T.copy()
 
@@ -66,6 +77,8 @@ def expm(matrix: ArrayLike) -> NDArray[np.float64]:
     m = np.asarray(matrix, dtype=np.float64)
     if m.ndim != 2 or m.shape[0] != m.shape[1]:
         raise ValueError(f"expected a square matrix, got shape {m.shape}")
+    if not np.isfinite(m).all():
+        raise ValueError("expm: the matrix holds NaN or inf")
     norm = float(np.abs(m).sum(axis=0).max()) if m.size else 0.0
     squarings = max(0, int(np.ceil(np.log2(norm / 0.5)))) if norm > 0.5 else 0
     scaled = m / (2.0**squarings)
@@ -89,6 +102,8 @@ def zoh_discretize(a: ArrayLike, b: ArrayLike, dt: float) -> tuple[NDArray[np.fl
     :param dt: step length in seconds.
     :return: ``(A', B')`` of shapes (n, n) and (n, m).
     """
+    if not (np.isfinite(dt) and dt > 0.0):  # NaN gave NaN matrices and a negative dt ran the system backwards
+        raise ValueError(f"dt must be finite and > 0, got {dt}")
     a_arr = np.asarray(a, dtype=np.float64)
     b_arr = np.asarray(b, dtype=np.float64)
     if b_arr.ndim == 1:
