@@ -1550,9 +1550,10 @@ class PSMPC(BaseAlgorithm):
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
         """SB3's ``set_env``; a GoalEnv (Dict observations) is flattened, as in the constructor and :meth:`load`."""
         goal_env, env = _flatten_goal_env(env)
+        super().set_env(env, force_reset)
+        # After SB3's space check: a set_env refused for other spaces planned with the refused env's compute_reward.
         if goal_env is not None and self._goal_reward_fn is not None:
             self._goal_reward_fn.use_env(goal_env)
-        super().set_env(env, force_reset)
         self._note_obs_normalization()
         self._check_reward_at_fit = True
         self._warn_if_env_settings_differ(env)

@@ -121,6 +121,14 @@ def test_a_goal_env_without_an_id_is_taken_by_load_and_set_env(tiny_kwargs, tmp_
     np.testing.assert_allclose(action, expected, atol=1e-6)
     reloaded.learn(20, reset_num_timesteps=False)
     assert reloaded.num_timesteps == 80
+    # A set_env refused for other spaces changes nothing: it made the planner score with the refused env's reward.
+    from gymnasium_robotics.envs.fetch.push import MujocoFetchPushEnv
+
+    assert reloaded._goal_reward_fn is not None
+    scoring = reloaded._goal_reward_fn._compute_reward
+    with pytest.raises(ValueError, match="spaces do not match"):
+        reloaded.set_env(TimeLimit(MujocoFetchPushEnv(reward_type="dense"), 50))
+    assert reloaded._goal_reward_fn._compute_reward == scoring
 
 
 def test_the_harness_runs_a_goal_env_by_id(tiny_kwargs) -> None:
