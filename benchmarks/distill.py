@@ -157,7 +157,7 @@ def main(argv: list[str] | None = None) -> None:
     # Earlier runs in --out are kept and summarised with these (their random baseline with this --n-eval-episodes):
     # they must have been made with the same settings.
     earlier = read_earlier_results(args.out)
-    check_sweep_settings(parser, args, earlier)
+    check_sweep_settings(parser, args, earlier, BUDGETS)
     specs = []
     for env_id in args.envs:
         budget = args.budget if args.budget is not None else BUDGETS[env_id]

@@ -16,6 +16,7 @@ import os
 import sys
 
 from sb3_psmpc.compare import (
+    ALGOS,
     EvalRow,
     RunSpec,
     check_sweep_arguments,
@@ -39,7 +40,7 @@ TARGETS = {
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--envs", nargs="+", default=list(TARGETS))
-    parser.add_argument("--algos", nargs="+", default=["psmpc", "sac", "mpc"])
+    parser.add_argument("--algos", nargs="+", default=["psmpc", "sac", "mpc"], choices=ALGOS)
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--n-eval-episodes", type=int, default=10)
@@ -75,7 +76,7 @@ def main(argv: list[str] | None = None) -> None:
     # folder's runs must have been made with these settings (a finished CEM run would stand for an iCEM one).
     previous = read_earlier_results(args.out)
     if not args.summarize_only:
-        check_sweep_settings(parser, args, previous)
+        check_sweep_settings(parser, args, previous, {env_id: budget for env_id, (budget, _) in TARGETS.items()})
     elif not previous:  # it reads results.csv (and a cut-short sweep's results_new.csv), not progress.csv
         parser.error(f"--summarize-only: {args.out} holds no results.csv or results_new.csv rows to summarise")
 
@@ -124,7 +125,8 @@ def main(argv: list[str] | None = None) -> None:
 
     lines = [summarize(rows), "", "| env | PSMPC target | PSMPC seeds meeting it |", "| --- | --- | --- |"]
     for env_id, (budget, target) in TARGETS.items():
-        finals = {r.seed: r.eval_mean for r in rows if r.env_id == env_id and r.algo == "psmpc" and r.timesteps >= budget}
+        # At the target's budget: a sweep run with a larger --budget has its last rows later, where no target is set.
+        finals = {r.seed: r.eval_mean for r in rows if r.env_id == env_id and r.algo == "psmpc" and r.timesteps == budget}
         if not finals or target is None:
             continue
         met = sum(v >= target for v in finals.values())

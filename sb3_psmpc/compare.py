@@ -19,7 +19,7 @@ import os
 import sys
 import time
 import traceback
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from typing import Any
@@ -220,6 +220,9 @@ class TimedEvalCallback(BaseCallback):
             )
         )
         self.logger.record(log_key, float(np.mean(returns)))
+        # Written at this evaluation's step, as SB3's EvalCallback does: recorded only, it appeared at the model's next
+        # dump under that later step, and the evaluation at the budget (after learn returned) never appeared.
+        self.logger.dump(timesteps)
         if self.spec.progress_csv:
             write_csv(self.rows[-1:], self.spec.progress_csv, append=True)
 
@@ -394,16 +397,28 @@ def check_sweep_arguments(
         parser.error(f"--overrides must be a JSON object of keyword arguments, got {args.overrides!r}")
 
 
-def check_sweep_settings(parser: argparse.ArgumentParser, args: argparse.Namespace, previous: Sequence[EvalRow]) -> None:
+def check_sweep_settings(
+    parser: argparse.ArgumentParser,
+    args: argparse.Namespace,
+    previous: Sequence[EvalRow],
+    default_budgets: Mapping[str, int] | None = None,
+) -> None:
     """Write a benchmark sweep's settings (those its runs' numbers depend on) into ``args.out`` (``settings.json``),
     or refuse (``parser.error``) to add runs made with other settings to the runs it holds: a resumed sweep keeps
-    them, and one summary would mix the two."""
+    them, and one summary would mix the two.
+
+    :param default_budgets: each env's budget without ``--budget``: a ``--budget`` equal to that of every env of the
+        sweep is the same setting as none (it was refused as another one)
+    """
     out = args.out
+    budget = args.budget
+    if budget is not None and default_budgets is not None and all(default_budgets.get(e) == budget for e in args.envs):
+        budget = None
     settings = {
         "overrides": args.overrides,
         "n_eval_episodes": args.n_eval_episodes,
         "eval_points": args.eval_points,
-        "budget": args.budget,  # None: each env's own
+        "budget": budget,  # None: each env's own
     }
     path = os.path.join(out, "settings.json")
     if os.path.exists(path) and previous:  # a sweep that finished no run holds none to mix
@@ -424,12 +439,17 @@ def write_csv(rows: Sequence[EvalRow], path: str, append: bool = False) -> None:
     """Write ``rows`` to ``path`` (``append``: add them to it; the header is written when the file is new)."""
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     new_file = not append or not os.path.exists(path)
-    with open(path, "a" if append else "w", newline="") as f:
+    # A rewrite goes to a temporary file that then replaces path: a sweep killed while rewriting results.csv (the
+    # time limit a resume is for) left a truncated file that the resume could not read.
+    target = path if append else f"{path}.tmp"
+    with open(target, "a" if append else "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(EvalRow.__dataclass_fields__))
         if new_file:
             writer.writeheader()
         for row in rows:
             writer.writerow(asdict(row))
+    if not append:
+        os.replace(target, path)
 
 
 def read_csv(path: str) -> list[EvalRow]:

@@ -114,6 +114,15 @@ def test_each_runs_tensorboard_folder_is_named_after_the_run(tmp_path) -> None:
     folders = sorted(path.name for path in tmp_path.iterdir() if path.is_dir())
     assert folders == ["psmpc_Pendulum-v1_0_1", "sac_Pendulum-v1_3_1"]  # PSMPC_1 and SAC_1 before
     assert (tmp_path / "psmpc_Pendulum-v1_0.zip").is_file()
+    # Each evaluation at its own step: SAC's mid-run one appeared at its next log dump's step, and the one at the
+    # budget (after learn returned) not at all.
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    sac_rows = run_one(RunSpec("sac", "Pendulum-v1", 4, 60, 30, 1, {"learning_starts": 10}, log_dir=str(tmp_path)))
+    events = EventAccumulator(str(tmp_path / "sac_Pendulum-v1_4_1"))
+    events.Reload()
+    logged = [(event.step, round(event.value, 3)) for event in events.Scalars("eval/mean_reward")]
+    assert logged == [(row.timesteps, round(row.eval_mean, 3)) for row in sac_rows] and [s for s, _ in logged] == [30, 60]
 
 
 def test_deterministic_episode_resets_the_plan_and_sums_reward_parts() -> None:
@@ -157,6 +166,25 @@ def test_read_earlier_results_keeps_a_cut_short_calls_runs(tmp_path) -> None:
     # Seed 1 comes whole from the newer call: its old 1,000-step row is not mixed with the rerun.
     assert by_key == {("psmpc", 0, 2000): -150.0, ("psmpc", 1, 2000): -160.0, ("sac", 0, 1000): -1200.0}
     assert read_earlier_results(str(tmp_path / "missing")) == []
+
+
+def test_a_rewrite_of_the_results_interrupted_midway_leaves_the_old_file_whole(tmp_path, monkeypatch) -> None:
+    # write_csv rewrote results.csv in place: a sweep killed while writing left a truncated file the resume failed on.
+    import csv
+
+    from sb3_psmpc.compare import EvalRow, read_csv, write_csv
+
+    path = str(tmp_path / "results.csv")
+    old = [EvalRow("psmpc", "Pendulum-v1", 0, 2000, 10.0, -150.0, 5.0)]
+    write_csv(old, path)
+
+    def killed(self, row):  # noqa: ANN001, ANN202
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(csv.DictWriter, "writerow", killed)
+    with pytest.raises(KeyboardInterrupt):
+        write_csv([*old, EvalRow("sac", "Pendulum-v1", 0, 2000, 3.0, -900.0, 5.0)], path)
+    assert read_csv(path) == old
 
 
 def test_a_sweep_cut_short_twice_keeps_the_first_sweeps_finished_runs(tmp_path, monkeypatch) -> None:
@@ -353,6 +381,8 @@ def test_a_sweep_with_other_settings_does_not_take_the_folders_runs_for_its_own(
     with pytest.raises(SystemExit):  # another budget: the folder's 2,000-step run is not this sweep's
         sample_efficiency.main([*argv, "--budget", "500"])
     assert "budget: None there, 500 here" in capsys.readouterr().err
+    sample_efficiency.main([*argv, "--budget", "2000"])  # Pendulum's own budget: the same setting (it was refused)
+    assert ran == [{}]
     # A sweep whose runs all failed leaves settings.json but no run: the corrected command may use the folder.
     failed = tmp_path / "failed"
     failed.mkdir()
@@ -368,6 +398,7 @@ def test_a_sweep_with_other_settings_does_not_take_the_folders_runs_for_its_own(
         (["--budget", "0"], "--budget must be >= 1"),
         (["--envs", "HalfCheetah-v5"], "no budget is known for ['HalfCheetah-v5']"),
         (["--overrides", "[1]"], "--overrides must be a JSON object"),
+        (["--algos", "sca"], "invalid choice: 'sca'"),  # it failed only after every other run of the sweep
     ],
 )
 def test_the_sample_efficiency_script_refuses_bad_arguments_by_name(args, message, tmp_path, monkeypatch, capsys) -> None:
@@ -439,3 +470,21 @@ def test_distill_refuses_bad_arguments_and_a_folder_of_runs_made_with_other_sett
     distill.main([*common, "--seeds", "1", "--overrides", '{"cem_iterations": 6}'])  # the same settings add seeds
     assert sorted({row.seed for row in read_csv(str(tmp_path / "results.csv"))}) == [0, 1]
     sys.modules.pop("distill", None)
+
+
+def test_the_sample_efficiency_target_is_judged_at_its_budget_in_a_longer_sweep(tmp_path, monkeypatch, capsys) -> None:
+    # With --budget 4000 the 2,000-step target of Pendulum-v1 was judged on each seed's 4,000-step row.
+    import sb3_psmpc.compare as compare
+
+    sample_efficiency = _sample_efficiency(monkeypatch)
+
+    def fake_run(spec: RunSpec) -> list:
+        return [
+            compare.EvalRow(spec.algo, spec.env_id, spec.seed, 2000, 1.0, -180.0, 1.0),
+            compare.EvalRow(spec.algo, spec.env_id, spec.seed, 4000, 2.0, -230.0, 1.0),
+        ]
+
+    monkeypatch.setattr(compare, "run_one", fake_run)
+    argv = ["--algos", "psmpc", "--envs", "Pendulum-v1", "--seeds", "0", "--workers", "1", "--budget", "4000"]
+    sample_efficiency.main([*argv, "--out", str(tmp_path)])
+    assert "| Pendulum-v1 | >= -200.0 | 1/1 |" in capsys.readouterr().out
