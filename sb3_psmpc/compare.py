@@ -407,24 +407,38 @@ def check_sweep_settings(
     or refuse (``parser.error``) to add runs made with other settings to the runs it holds: a resumed sweep keeps
     them, and one summary would mix the two.
 
-    :param default_budgets: each env's budget without ``--budget``: a ``--budget`` equal to that of every env of the
-        sweep is the same setting as none (it was refused as another one)
+    :param default_budgets: each env's budget without ``--budget``. Given, the budget is kept per env and compared
+        for the envs both sweeps name: ``--budget 2000`` is then the same setting as none on Pendulum-v1 (whose own
+        budget it is), whichever other envs either sweep ran.
     """
     out = args.out
-    budget = args.budget
-    if budget is not None and default_budgets is not None and all(default_budgets.get(e) == budget for e in args.envs):
-        budget = None
+
+    def budgets_of(value: Any) -> Any:
+        """``value`` (a settings.json budget, or ``args.budget``) per env of this sweep, where the defaults are known."""
+        if default_budgets is None or isinstance(value, dict):
+            return value
+        return {env_id: value if value is not None else default_budgets.get(env_id) for env_id in args.envs}
+
     settings = {
         "overrides": args.overrides,
         "n_eval_episodes": args.n_eval_episodes,
         "eval_points": args.eval_points,
-        "budget": budget,  # None: each env's own
+        "budget": budgets_of(args.budget),
     }
     path = os.path.join(out, "settings.json")
     if os.path.exists(path) and previous:  # a sweep that finished no run holds none to mix
         with open(path) as file:
             earlier = json.load(file)
+        earlier["budget"] = budgets_of(earlier.get("budget"))
         differ = {key: (earlier.get(key), value) for key, value in settings.items() if earlier.get(key) != value}
+        if isinstance(earlier["budget"], dict) and isinstance(settings["budget"], dict):
+            then, now = earlier["budget"], settings["budget"]
+            other = [env_id for env_id in now if env_id in then and then[env_id] != now[env_id]]
+            differ.pop("budget", None)
+            if other:
+                differ["budget"] = ({env_id: then[env_id] for env_id in other}, {env_id: now[env_id] for env_id in other})
+            # The earlier sweep's other envs stay in settings.json.
+            settings["budget"] = {**then, **now}
         if differ:
             changes = ", ".join(f"{key}: {old!r} there, {new!r} here" for key, (old, new) in differ.items())
             parser.error(f"{out} holds runs made with other settings ({changes}): pass another --out")

@@ -911,11 +911,15 @@ class ActorPolicy(BasePolicy):
 
         :param states: ``(N, obs_dim)`` states of ``D'``
         :param labels: ``(N, act_dim)`` planner actions at those states
+        :param epochs: passes over the data; 0 only refits the input normaliser to ``states``, re-expressing the
+            weights so the actor computes the same function (and returns NaN: no epoch was run)
         """
         if len(states) != len(labels) or len(states) == 0:
             raise ValueError(f"fit() needs as many labels as states, and some: got {len(states)} and {len(labels)}")
-        if not (is_count(epochs, 1) and is_count(batch_size, 1)):  # batch_size -1 trained nothing and returned NLL 0
-            raise ValueError(f"fit() needs epochs and batch_size ints >= 1, got epochs={epochs!r}, batch_size={batch_size!r}")
+        if not (is_count(epochs, 0) and is_count(batch_size, 1)):  # batch_size -1 trained nothing and returned NLL 0
+            raise ValueError(
+                f"fit() needs epochs an int >= 0 and batch_size an int >= 1, got epochs={epochs!r}, batch_size={batch_size!r}"
+            )
         obs = th.as_tensor(states, dtype=th.float32, device=self.device)
         act = self._action_batch(labels, len(states), "labels")
         for name, values in (("states", obs), ("labels", act)):

@@ -332,22 +332,27 @@ def register_reward(
     :param env_kwargs: the env's constructor arguments the functions assume at their registered values: ``PSMPC``
         does not use them for an env made with another value of one of these
     """
-    if isinstance(env_kwargs, str) or not all(isinstance(name, str) for name in env_kwargs):
-        # tuple("ctrl_cost_weight") would be its letters, none of them a setting: the check would never fire.
+    if isinstance(env_kwargs, str):  # tuple("ctrl_cost_weight") would be its letters: the check would never fire
         raise TypeError(f"register_reward: env_kwargs must be a tuple of argument names, got {env_kwargs!r}")
-    assumed = _assumed_settings(env_id)
+    env_kwargs = tuple(env_kwargs)
+    if not all(isinstance(name, str) for name in env_kwargs):
+        raise TypeError(f"register_reward: env_kwargs must be a tuple of argument names, got {env_kwargs!r}")
+    # A factory taking only **kwargs (or one without a signature) has no defaults to compare with: its settings are
+    # left to the first fit's check of the rewards, so any name is taken.
+    assumed = _assumed_settings(env_id, only_with_defaults=True) if env_kwargs else None
     unknown = [name for name in env_kwargs if assumed is not None and name not in assumed]
     if unknown:
         raise ValueError(
             f"register_reward: env_kwargs {unknown} are neither constructor arguments with a default of {env_id!r}'s "
             "env nor set by its registration, so an env's setting of them could never be compared (misspelt?)"
         )
-    REWARD_SPECS[env_id] = RewardSpec(reward_fn, termination_fn, note or "registered by user", exact, tuple(env_kwargs))
+    REWARD_SPECS[env_id] = RewardSpec(reward_fn, termination_fn, note or "registered by user", exact, env_kwargs)
 
 
-def _assumed_settings(env_id: str | None) -> dict[str, Any] | None:
+def _assumed_settings(env_id: str | None, only_with_defaults: bool = False) -> dict[str, Any] | None:
     """The settings a registered ``env_id`` is made with unless told otherwise: its creator's defaults, overridden by
-    its registration's kwargs; ``None`` when the id is not registered in this process (a ``SubprocVecEnv`` worker's)."""
+    its registration's kwargs; ``None`` when the id is not registered in this process (a ``SubprocVecEnv`` worker's)
+    or its entry point cannot be imported here, and (``only_with_defaults``) when its creator has no defaults."""
     import inspect
 
     import gymnasium as gym
@@ -357,15 +362,17 @@ def _assumed_settings(env_id: str | None) -> dict[str, Any] | None:
         return None
     try:
         registered = gym.spec(env_id)
-    except gym.error.Error:
+        entry_point = registered.entry_point
+        creator = load_env_creator(entry_point) if isinstance(entry_point, str) else entry_point
+    except (gym.error.Error, ImportError, AttributeError):
         return None
-    entry_point = registered.entry_point
-    creator = load_env_creator(entry_point) if isinstance(entry_point, str) else entry_point
     try:
         parameters = inspect.signature(creator).parameters  # type: ignore[arg-type]
     except (TypeError, ValueError):  # a creator without a signature: only the registered kwargs are known
         parameters = {}  # type: ignore[assignment]
     defaults = {name: p.default for name, p in parameters.items() if p.default is not inspect.Parameter.empty}
+    if only_with_defaults and not defaults:
+        return None
     return {**defaults, **registered.kwargs}
 
 

@@ -380,9 +380,19 @@ def test_a_sweep_with_other_settings_does_not_take_the_folders_runs_for_its_own(
     assert ran == [{}]
     with pytest.raises(SystemExit):  # another budget: the folder's 2,000-step run is not this sweep's
         sample_efficiency.main([*argv, "--budget", "500"])
-    assert "budget: None there, 500 here" in capsys.readouterr().err
+    assert "budget: {'Pendulum-v1': 2000} there, {'Pendulum-v1': 500} here" in capsys.readouterr().err
     sample_efficiency.main([*argv, "--budget", "2000"])  # Pendulum's own budget: the same setting (it was refused)
     assert ran == [{}]
+    # Budgets are compared per env: a 2,000-step sweep of two envs and one of Pendulum alone share Pendulum's runs.
+    mixed = tmp_path / "mixed"
+    both = [*argv[:3], "Pendulum-v1", "InvertedPendulum-v5", *argv[4:-1], str(mixed), "--budget", "2000"]
+    sample_efficiency.main(both)
+    sample_efficiency.main([*argv[:-1], str(mixed), "--budget", "2000"])
+    sample_efficiency.main([*argv[:-1], str(mixed)])
+    assert len(ran) == 3  # the two runs of the first sweep, then nothing left to run
+    with pytest.raises(SystemExit):  # InvertedPendulum's own budget is 3,000: its 2,000-step run is not this one
+        sample_efficiency.main([*argv[:3], "InvertedPendulum-v5", *argv[4:-1], str(mixed)])
+    assert "budget: {'InvertedPendulum-v5': 2000} there, {'InvertedPendulum-v5': 3000} here" in capsys.readouterr().err
     # A sweep whose runs all failed leaves settings.json but no run: the corrected command may use the folder.
     failed = tmp_path / "failed"
     failed.mkdir()

@@ -103,6 +103,11 @@ def test_sysid_refuses_closed_loop_data_that_is_rank_deficient_up_to_float32_rou
 
     with pytest.raises(ValueError, match="persistently exciting.*nearly so"):
         fit_linear_dynamics(*closed_loop(0.0))
+    x, u, y = closed_loop(0.1)
+    with pytest.raises(ValueError, match="persistently exciting"):  # an input never used: a column of zeros
+        fit_linear_dynamics(x, np.concatenate([u[:, :1], np.zeros_like(u[:, 1:])], axis=1), y)
+    with pytest.raises(ValueError, match="persistently exciting"):  # fewer transitions than unknowns
+        fit_linear_dynamics(x[:5], u[:5], y[:5])
     a_fit, b_fit = fit_linear_dynamics(*closed_loop(0.1))
     assert np.abs(a_fit - a).max() < 0.05 and np.abs(b_fit - b).max() < 0.05
 

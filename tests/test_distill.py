@@ -109,8 +109,8 @@ def test_actor_fit_refuses_counts_that_train_nothing_before_anything_changes() -
     actor = ActorPolicy(spaces.Box(-1, 1, (2,), np.float32), spaces.Box(-1, 1, (1,), np.float32), net_arch=[4])
     before = [p.clone() for p in actor.state_dict().values()]
     states, labels = np.random.default_rng(0).normal(size=(8, 2)) * 5.0, np.zeros((8, 1))
-    for epochs, batch_size in ((1, -1), (1, 0), (0, 4), (1, 2.0)):
-        with pytest.raises(ValueError, match="epochs and batch_size ints >= 1"):
+    for epochs, batch_size in ((1, -1), (1, 0), (-1, 4), (1, 2.0)):
+        with pytest.raises(ValueError, match="epochs an int >= 0 and batch_size an int >= 1"):
             actor.fit(states, labels, epochs=epochs, batch_size=batch_size)  # type: ignore[arg-type]
     assert all(th.equal(a, b) for a, b in zip(before, actor.state_dict().values()))
 

@@ -236,10 +236,24 @@ def test_register_reward_refuses_env_kwargs_that_could_never_be_compared(monkeyp
         register_reward("HalfCheetah-v5", half_cheetah_reward, env_kwargs="ctrl_cost_weight")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match=r"\['ctrl_cost_weigth'\].*misspelt"):
         register_reward("HalfCheetah-v5", half_cheetah_reward, env_kwargs=("ctrl_cost_weigth",))
-    register_reward("HalfCheetah-v5", half_cheetah_reward, env_kwargs=("ctrl_cost_weight",))
+    register_reward("HalfCheetah-v5", half_cheetah_reward, env_kwargs=(name for name in ["ctrl_cost_weight"]))
     made = gym.make("HalfCheetah-v5", ctrl_cost_weight=0.5)
     assert changed_reward_kwargs(made.spec) == {"ctrl_cost_weight": 0.5}
     made.close()
+
+    # A factory taking only **kwargs has no defaults to check names against, and an entry point that cannot be
+    # imported here (a worker's plugin) none at all: both are taken, their settings left to the first fit's check.
+    def factory(**kwargs: Any) -> gym.Env:
+        return gym.make("Pendulum-v1")
+
+    for env_id, entry_point in (("FactoryForRewardTest-v0", factory), ("PluginForRewardTest-v0", "not_installed:Env")):
+        gym.register(env_id, entry_point=entry_point)
+        try:
+            monkeypatch.setitem(REWARD_SPECS, env_id, REWARD_SPECS["Pendulum-v1"])
+            register_reward(env_id, half_cheetah_reward, env_kwargs=("weight",))
+            assert REWARD_SPECS[env_id].env_kwargs == ("weight",)
+        finally:
+            del gym.registry[env_id]
 
 
 def test_hopper_at_infinite_height_is_terminal_as_in_the_env() -> None:

@@ -53,8 +53,11 @@ def fit_linear_dynamics(
         # is rank deficient up to the float32 rounding of the stored actions, and least squares then returned
         # entries of ~1e4 for a B' of ~0.1. With unit-norm columns (so units do not matter), a singular value
         # below sqrt(eps) of the largest leaves half the digits of the fit to noise: refused as well.
+        # Fewer rows than unknowns, or a column of zeros, is rank deficient outright (the SVD of a short matrix has
+        # no zero among its min(N, n + m) values).
         norms = np.linalg.norm(z, axis=0)
-        singular = np.linalg.svd(z / np.where(norms > 0.0, norms, 1.0), compute_uv=False) if norms.all() else np.zeros(1)
+        full = z.shape[0] >= z.shape[1] and norms.all()
+        singular = np.linalg.svd(z / np.where(norms > 0.0, norms, 1.0), compute_uv=False) if full else np.array([1.0, 0.0])
         if singular[-1] < np.sqrt(np.finfo(np.float64).eps) * singular[0]:
             raise ValueError(
                 "data is not persistently exciting: [x, u] is rank deficient or nearly so "
