@@ -12,7 +12,7 @@ neither makes the ensemble learn the reward (see ``PSMPC``).
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any
 
@@ -323,7 +323,7 @@ def register_reward(
     termination_fn: TransitionFn | None = None,
     note: str = "",
     exact: bool = False,
-    env_kwargs: tuple[str, ...] = (),
+    env_kwargs: Iterable[str] = (),
 ) -> None:
     """Make ``PSMPC`` plan with ``reward_fn`` (and ``termination_fn``) whenever it meets ``env_id``.
 
