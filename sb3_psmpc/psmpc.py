@@ -6,6 +6,8 @@ same algorithm without posterior sampling (the paper's baseline).
 
 from __future__ import annotations
 
+import copy
+import inspect
 import io
 import math
 import pathlib
@@ -26,7 +28,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.preprocessing import is_image_space
-from stable_baselines3.common.save_util import load_from_pkl, load_from_zip_file, save_to_pkl
+from stable_baselines3.common.save_util import load_from_pkl, load_from_zip_file, recursive_getattr, save_to_pkl
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import is_vectorized_observation, safe_mean
 from stable_baselines3.common.vec_env import VecEnv
@@ -1386,7 +1388,21 @@ class PSMPC(BaseAlgorithm):
                 policy_params = {**kept, **fresh}
                 solve_terminal_cost = True
             params["policy"] = policy_params
-        super().set_parameters(params, exact_match=exact_match, device=device)
+        # torch's load_state_dict copies every tensor that fits before it raises on one that does not: a file of
+        # another ensemble size left this model with its bounds, normalisers and fitted flag on its own random
+        # weights. So all or nothing: on any failure every state dict is put back as it was.
+        before = {name: copy.deepcopy(recursive_getattr(self, name).state_dict()) for name in self._get_torch_save_params()[0]}
+        try:
+            super().set_parameters(params, exact_match=exact_match, device=device)
+        except (RuntimeError, ValueError, KeyError) as error:
+            for name, state in before.items():
+                recursive_getattr(self, name).load_state_dict(state)
+            # A RuntimeError, which SB3's load passes on: on a ValueError it retries a DQN patch that reads
+            # params["policy.optimizer"], which a PSMPC file has not, and raised KeyError('policy.optimizer').
+            raise RuntimeError(
+                f"Could not set this {type(self).__name__} model's parameters (nothing was changed): the file's "
+                f"weights or optimizer state do not fit this model's: {error}"
+            ) from error
         if solve_terminal_cost and self.policy.ensemble.fitted:
             self.policy.fit_terminal_cost()
 
@@ -1511,6 +1527,17 @@ class PSMPC(BaseAlgorithm):
             )
         if rewind is not None:
             cast(io.IOBase, path).seek(rewind)
+        # SB3 writes every keyword into the model's __dict__: load(path, horizn=7) planned with the saved horizon
+        # and kept a stray attribute, where the constructor raises TypeError.
+        arguments = [name for name in inspect.signature(cls.__init__).parameters if name not in ("self", "policy", "env")]
+        settable = {*arguments, *(data or {}), "act_with"}
+        misspelt = sorted(name for name in kwargs if name not in settable)
+        if misspelt:
+            import difflib
+
+            meant = {name: difflib.get_close_matches(name, arguments, n=1) for name in misspelt}
+            hints = ", ".join(f"{name!r}" + (f" (did you mean {near[0]!r}?)" if near else "") for name, near in meant.items())
+            raise TypeError(f"{cls.__name__}.load got keyword arguments that are not {cls.__name__} arguments: {hints}")
         act_with = kwargs.pop("act_with", None)  # a property: SB3 would write it into __dict__, unread
         given_reward_fn = "reward_fn" in (custom_objects or {}) or "reward_fn" in kwargs
         if (data or {}).get("learn_reward") and (data or {}).get("reward_fn") is not None and not given_reward_fn:
@@ -1540,8 +1567,19 @@ class PSMPC(BaseAlgorithm):
         archive format, which is a zip too, but without a model's ``data``."""
         if rewind is not None:
             cast(io.IOBase, path).seek(rewind)
-        names = zip_member_names(path) or []
-        if "data" not in names and any(name.endswith("/data.pkl") for name in names):
+        try:
+            with zipfile.ZipFile(path) as archive:  # type: ignore[arg-type]
+                members = archive.infolist()
+        except (zipfile.BadZipFile, OSError, ValueError):
+            return
+        finally:
+            if rewind is not None:
+                cast(io.IOBase, path).seek(rewind)
+        names = [member.filename for member in members]
+        # A model file cut short can end with a whole policy.pth, itself a torch zip: zipfile then finds that inner
+        # archive's end record and opens it, which starts past the file's start (a real policy file starts at it).
+        starts_at_the_start = bool(members) and min(member.header_offset for member in members) == (rewind or 0)
+        if starts_at_the_start and "data" not in names and any(name.endswith("/data.pkl") for name in names):
             raise ValueError(
                 f"{path!r} holds a single policy saved by torch (an exported actor: ActorPolicy.save or "
                 f"export_actor), not a {cls.__name__} model: load it with sb3_psmpc.ActorPolicy.load"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import io
 import json
 import threading
@@ -351,10 +352,44 @@ def test_learn_without_an_env_says_so(saved_model) -> None:
 
 
 def test_truncated_save_file(saved_model) -> None:
+    # A file cut after a whole policy.pth (a torch zip itself) was called "an exported actor": zipfile opened the
+    # inner archive. (The pattern "|zip" matched the file's name, so this test passed on that wrong message.)
     data = saved_model.read_bytes()
-    saved_model.write_bytes(data[: len(data) // 2])
-    with pytest.raises(ValueError, match="truncated or corrupt|zip"):
-        PSMPC.load(saved_model)
+    for eighths in range(1, 8):
+        saved_model.write_bytes(data[: len(data) * eighths // 8])
+        with pytest.raises(ValueError, match="the file is truncated or corrupt"):
+            PSMPC.load(saved_model)
+        with pytest.raises(ValueError, match="the file is truncated or corrupt"):
+            PSMPC.load(io.BytesIO(saved_model.read_bytes()))
+
+
+def test_set_parameters_from_a_file_that_does_not_fit_changes_nothing(saved_model, tiny_kwargs, tmp_path) -> None:
+    # torch copied every tensor that fitted before raising on one that did not: a file of another ensemble size left
+    # its bounds, normalisers and fitted flag on this model's random weights, and a later learn skipped the first fit.
+    other = PSMPC("MlpPolicy", "Pendulum-v1", seed=1, **{**tiny_kwargs, "ensemble_size": 1})
+    before = {key: value.clone() for key, value in other.policy.state_dict().items()}
+    optimizer_before = copy.deepcopy(other.policy.model_optimizer.state_dict())
+    with pytest.raises(RuntimeError, match=r"nothing was changed"):
+        other.set_parameters(str(saved_model))
+    assert all(th.equal(value, before[key]) for key, value in other.policy.state_dict().items())
+    assert other.policy.model_optimizer.state_dict() == optimizer_before and not other.policy.ensemble.fitted
+    # A file whose optimizer state does not fit its weights: SB3's DQN patch raised KeyError('policy.optimizer').
+    wider = tmp_path / "shallower.zip"
+    PSMPC("MlpPolicy", "Pendulum-v1", seed=0, **{**tiny_kwargs, "policy_kwargs": {"net_arch": [32]}}).save(wider)
+    mixed = tmp_path / "mixed.zip"
+    with zipfile.ZipFile(saved_model) as own, zipfile.ZipFile(wider) as other_file, zipfile.ZipFile(mixed, "w") as out:
+        for member in own.infolist():
+            source = other_file if member.filename == "policy.model_optimizer.pth" else own
+            out.writestr(member, source.read(member.filename))
+    with pytest.raises(RuntimeError, match="optimizer state do not fit"):
+        PSMPC.load(mixed)
+
+
+def test_load_refuses_misspelt_keyword_arguments(saved_model) -> None:
+    # SB3 wrote them into the model's __dict__: load(path, horizn=7) planned with the saved horizon, without a word.
+    with pytest.raises(TypeError, match=r"'horizn' \(did you mean 'horizon'\?\)"):
+        PSMPC.load(saved_model, horizn=7)
+    assert PSMPC.load(saved_model, horizon=7).horizon == 7
 
 
 def test_a_wrong_env_is_not_called_a_corrupt_file(saved_model) -> None:
