@@ -28,9 +28,13 @@ ENV_ID = "sb3_psmpc/Arm7DoFReach-v0"
 FIELDS = ["algo", "seed", "timesteps", "train_seconds", "final_distance", "final_distance_std", "eval_return"]
 
 
-def evaluate_final_distance(model: Any, env: Any, n_episodes: int) -> tuple[float, float, float]:
-    """Mean and std of the last step's ``info["distance"]`` over deterministic episodes, and the mean return."""
-    episodes = [deterministic_episode(model, env) for _ in range(n_episodes)]
+def evaluate_final_distance(model: Any, env: Any, n_episodes: int, seed: int) -> tuple[float, float, float]:
+    """Mean and std of the last step's ``info["distance"]`` over deterministic episodes, and the mean return.
+
+    Every evaluation plays the same goals: its first reset is seeded with ``seed``. (Until the thirty-third session
+    the env was seeded once, so each evaluation point played the next episodes' goals of one stream.)
+    """
+    episodes = [deterministic_episode(model, env, seed=seed if i == 0 else None) for i in range(n_episodes)]
     distances = [float(e.last_info["distance"]) for e in episodes]
     return float(np.mean(distances)), float(np.std(distances)), float(np.mean([e.episode_return for e in episodes]))
 
@@ -48,7 +52,6 @@ def run(algo: str, seed: int, budget: int, eval_freq: int, n_eval_episodes: int,
     th.set_num_threads(int(os.environ.get("SB3_PSMPC_THREADS", "1")))
     env = make_vec_env(ENV_ID, n_envs=1, seed=seed)
     eval_env = gym.make(ENV_ID)
-    eval_env.reset(seed=seed + 1000)
     if algo == "sac":
         model: Any = SAC("MlpPolicy", env, seed=seed, **overrides)
     else:
@@ -64,7 +67,7 @@ def run(algo: str, seed: int, budget: int, eval_freq: int, n_eval_episodes: int,
 
         def evaluate(self) -> None:
             began = time.perf_counter()
-            dist, dist_std, ret = evaluate_final_distance(self.model, eval_env, n_eval_episodes)
+            dist, dist_std, ret = evaluate_final_distance(self.model, eval_env, n_eval_episodes, seed + 1000)
             row = [algo, seed, self.model.num_timesteps, round(began - self.start - self.eval_seconds, 1), dist, dist_std, ret]
             self.eval_seconds += time.perf_counter() - began
             new = not os.path.exists(os.path.join(out, "results.csv"))

@@ -76,8 +76,16 @@ def check_model(env_id: str, path: str, seed: int, n_states: int, max_steps: int
     ev32 = policy.evaluator
     if ev32.prepare_weights(None, th.device("cpu")).dtype != th.float32:
         raise RuntimeError(f"{path}: the reference evaluator does not plan in float32")
-    ev16 = TrajectoryEvaluator(
-        ev32.ensemble, ev32.reward_fn, ev32.termination_fn, ev32.num_particles, ev32.propagation, th.bfloat16, ev32.frozen_dims
+    ev16 = TrajectoryEvaluator(  # the reference's every setting but the dtype (the terminal cost and risk too)
+        ev32.ensemble,
+        ev32.reward_fn,
+        ev32.termination_fn,
+        ev32.num_particles,
+        ev32.propagation,
+        th.bfloat16,
+        ev32.frozen_dims,
+        ev32.risk_aversion,
+        ev32.terminal_cost,
     )
     twin = TwinEvaluator(ev32, ev16, policy.num_elites)
     base = policy.planner

@@ -53,7 +53,7 @@ def rail_termination(rail: float):  # type: ignore[no-untyped-def]
     return termination
 
 
-def run_episode(model: PSMPC, env: gym.Env) -> tuple[float, float]:
+def run_episode(model: PSMPC, env: gym.Env, seed: int | None = None) -> tuple[float, float]:
     """One deterministic episode: its return and the largest one-step error of the predicted cart x and velocity."""
     worst = [0.0]
 
@@ -67,7 +67,7 @@ def run_episode(model: PSMPC, env: gym.Env) -> tuple[float, float]:
         predicted = mean[:, 0, : len(obs)].mean(dim=0).numpy()
         worst[0] = max(worst[0], float(np.abs(predicted - (next_obs - obs))[[0, 2]].max()))
 
-    result = deterministic_episode(model, env, on_step=check)
+    result = deterministic_episode(model, env, on_step=check, seed=seed)
     return result.episode_return, worst[0]
 
 
@@ -103,8 +103,8 @@ def main(argv: list[str] | None = None) -> None:
         model.policy.evaluator.reward_fn = centring_reward(w_x, w_v)
         model.policy.evaluator.termination_fn = rail_termination(rail) if rail > 0 else inverted_pendulum_termination
         env = gym.make(ENV_ID, max_episode_steps=args.max_steps)
-        env.reset(seed=1000)
-        results = [run_episode(model, env) for _ in range(args.episodes)]
+        # The harness's start states (seeded first reset); a reset(seed=) before it shifted them by one episode.
+        results = [run_episode(model, env, seed=1000 if i == 0 else None) for i in range(args.episodes)]
         returns = [r for r, _ in results]
         horizon = model.policy.planner.horizon
         print(

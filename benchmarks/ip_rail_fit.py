@@ -14,7 +14,6 @@ model and its replay buffer, then prints:
 from __future__ import annotations
 
 import argparse
-import copy
 import json
 import os
 
@@ -25,7 +24,7 @@ from stable_baselines3.common.env_util import make_vec_env
 
 from sb3_psmpc import PSMPC
 from sb3_psmpc.buffers import Transitions
-from sb3_psmpc.compare import RunSpec, _make_model
+from sb3_psmpc.compare import RunSpec, _make_model, overrides_tag
 from sb3_psmpc.dynamics import ProbabilisticEnsemble
 from sb3_psmpc.rewards import inverted_pendulum_off_rail
 
@@ -34,7 +33,8 @@ BUDGET = 3000
 
 
 def trained(seed: int, overrides: dict, out: str) -> PSMPC:
-    path = os.path.join(out, f"psmpc_s{seed}")
+    # Named by the overrides too: a cached model was loaded whatever --overrides said.
+    path = os.path.join(out, f"psmpc_s{seed}_{overrides_tag(overrides)}")
     if not os.path.exists(path + ".zip"):
         spec = RunSpec("psmpc", ENV_ID, seed, BUDGET, BUDGET, overrides=overrides)
         model = _make_model(spec, make_vec_env(ENV_ID, n_envs=1, seed=seed))
@@ -66,11 +66,23 @@ def relative_rmse(ensemble: ProbabilisticEnsemble, obs: np.ndarray, actions: np.
 
 
 def fresh_fit(model: PSMPC, data: Transitions, epochs: int) -> tuple[ProbabilisticEnsemble, int]:
-    """The model's ensemble re-initialised and fitted once on ``data`` with the run's fit options."""
-    ensemble = copy.deepcopy(model.policy.ensemble)
-    for module in ensemble.modules():
-        if module is not ensemble and hasattr(module, "reset_parameters"):
-            module.reset_parameters()  # type: ignore[operator]
+    """A new ensemble of the model's shape (seeded: both fits start from the same weights) fitted once on ``data``
+    with the run's fit options.
+
+    Until the thirty-third session this deep-copied the trained ensemble and called ``reset_parameters`` on its
+    submodules, of which it has none (its weights are ``ParameterList`` s): every "fresh fit" went on from the
+    trained weights.
+    """
+    trained_ensemble = model.policy.ensemble
+    th.manual_seed(0)
+    ensemble = ProbabilisticEnsemble(
+        trained_ensemble.obs_dim,
+        trained_ensemble.action_dim,
+        trained_ensemble.ensemble_size,
+        trained_ensemble.hidden_sizes,
+        trained_ensemble.activation,
+        learn_reward=trained_ensemble.learn_reward,
+    )
     learning_rate = float(model.policy.model_learning_rate)
     optimizer = th.optim.Adam(ensemble.parameters(), lr=learning_rate, weight_decay=model.weight_decay)
     report = ensemble.fit(

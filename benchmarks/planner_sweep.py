@@ -24,14 +24,15 @@ import torch as th
 
 import sb3_psmpc.envs  # noqa: F401  (our env ids)
 from sb3_psmpc import PSMPC, load_hyperparams
-from sb3_psmpc.compare import deterministic_episode
+from sb3_psmpc.compare import deterministic_episode, overrides_tag
 from sb3_psmpc.planning import make_optimizer
 
 
 def evaluate(model: PSMPC, env: gym.Env, episodes: int, seed: int) -> dict[str, float]:
-    env.reset(seed=seed)
     began, evals_before = time.perf_counter(), model.policy.planner.evaluator.model_evaluations
-    results = [deterministic_episode(model, env) for _ in range(episodes)]
+    # The harness's start states: the first reset seeded. (A reset(seed=) before it, until the thirty-third session,
+    # made the episodes start states 2 to N + 1 of that seeding.)
+    results = [deterministic_episode(model, env, seed=seed if i == 0 else None) for i in range(episodes)]
     steps = sum(r.steps for r in results)
     summary = {"return": float(np.mean([r.episode_return for r in results]))}
     for key in results[0].reward_parts:
@@ -56,7 +57,10 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     th.set_num_threads(args.threads)
     os.makedirs(args.out, exist_ok=True)
-    path = args.model or os.path.join(args.out, f"{args.env.replace('/', '_')}_s{args.seed}_{args.train_steps}")
+    # Named by the training overrides too: a model cached under the same env, seed and steps was loaded whatever
+    # --train-overrides said.
+    tag = f"_{overrides_tag(args.train_overrides)}" if args.train_overrides else ""
+    path = args.model or os.path.join(args.out, f"{args.env.replace('/', '_')}_s{args.seed}_{args.train_steps}{tag}")
     if args.model is None and not os.path.exists(path + ".zip"):
         model = PSMPC("MlpPolicy", args.env, seed=args.seed, **{**load_hyperparams(args.env), **args.train_overrides})
         model.learn(args.train_steps)

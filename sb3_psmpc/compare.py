@@ -49,6 +49,7 @@ __all__ = [
     "read_earlier_results",
     "check_sweep_arguments",
     "check_sweep_settings",
+    "overrides_tag",
     "plot",
     "main",
 ]
@@ -395,6 +396,14 @@ def check_sweep_arguments(
         parser.error(f"no budget is known for {unknown} (only for {list(budgets)}): pass --budget")
     if not isinstance(args.overrides, dict):
         parser.error(f"--overrides must be a JSON object of keyword arguments, got {args.overrides!r}")
+
+
+def overrides_tag(overrides: Mapping[str, Any]) -> str:
+    """A short name for a dict of keyword arguments (the same for equal dicts, whatever their order), for the file
+    name of a model cached by a benchmark, so one trained with other arguments is not taken for it."""
+    import hashlib
+
+    return hashlib.sha1(json.dumps(overrides, sort_keys=True, default=repr).encode()).hexdigest()[:10]
 
 
 def check_sweep_settings(

@@ -498,3 +498,43 @@ def test_the_sample_efficiency_target_is_judged_at_its_budget_in_a_longer_sweep(
     argv = ["--algos", "psmpc", "--envs", "Pendulum-v1", "--seeds", "0", "--workers", "1", "--budget", "4000"]
     sample_efficiency.main([*argv, "--out", str(tmp_path)])
     assert "| Pendulum-v1 | >= -200.0 | 1/1 |" in capsys.readouterr().out
+
+
+def test_the_arm_and_planner_sweep_evaluations_play_the_harness_start_states(monkeypatch) -> None:
+    # arm_reach seeded its eval env once, so each evaluation point played other goals; planner_sweep reset(seed=)
+    # before an episode that reset again, so its episodes were start states 2 to N + 1 of the seeding.
+    import pathlib
+    from types import SimpleNamespace
+
+    from sb3_psmpc.compare import EpisodeResult
+
+    monkeypatch.syspath_prepend(str(pathlib.Path(__file__).parent.parent / "benchmarks"))
+    import arm_reach
+    import planner_sweep
+
+    seeds: list[int | None] = []
+    resets: list[int | None] = []
+
+    def episode(model, env, on_step=None, seed=None):  # noqa: ANN001, ANN202
+        seeds.append(seed)
+        return EpisodeResult(-1.0, 1, {"distance": 0.5}, {"reward_dist": -1.0})
+
+    class Env:
+        def reset(self, seed=None):  # noqa: ANN001, ANN202
+            resets.append(seed)
+
+    for module in (arm_reach, planner_sweep):
+        monkeypatch.setattr(module, "deterministic_episode", episode)
+    for _ in range(2):
+        arm_reach.evaluate_final_distance(None, Env(), 3, 1000)
+    assert seeds == [1000, None, None] * 2 and resets == []
+    seeds.clear()
+    model = SimpleNamespace(policy=SimpleNamespace(planner=SimpleNamespace(evaluator=SimpleNamespace(model_evaluations=0))))
+    planner_sweep.evaluate(model, Env(), 3, 1000)  # type: ignore[arg-type]
+    assert seeds == [1000, None, None] and resets == []
+
+
+def test_overrides_tag_names_equal_overrides_alike_and_others_apart() -> None:
+    from sb3_psmpc.compare import overrides_tag
+
+    assert overrides_tag({"a": 1, "b": [2]}) == overrides_tag({"b": [2], "a": 1}) != overrides_tag({"a": 2, "b": [2]})
