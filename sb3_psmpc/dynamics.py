@@ -242,7 +242,8 @@ class ProbabilisticEnsemble(nn.Module):
         # model, so they load unchanged instead of failing as "corrupt" (every other key stays required). Only a dict
         # that holds this ensemble at all is such a save: a partial one (set_parameters(exact_match=False) with the
         # actor's weights alone) must leave the fitted normaliser as it is.
-        if prefix + "input_mean" in state_dict:
+        # The weights must be in it too: a partial dict of the input normaliser alone reset a fitted target normaliser.
+        if prefix + "input_mean" in state_dict and prefix + "weights.0" in state_dict:
             for name, value in (("target_mean", 0.0), ("target_std", 1.0), ("learns_variance", True)):
                 state_dict.setdefault(prefix + name, th.full_like(getattr(self, name), value))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)

@@ -1400,8 +1400,8 @@ class PSMPC(BaseAlgorithm):
             # A RuntimeError, which SB3's load passes on: on a ValueError it retries a DQN patch that reads
             # params["policy.optimizer"], which a PSMPC file has not, and raised KeyError('policy.optimizer').
             raise RuntimeError(
-                f"Could not set this {type(self).__name__} model's parameters (nothing was changed): the file's "
-                f"weights or optimizer state do not fit this model's: {error}"
+                f"Could not set this {type(self).__name__} model's parameters (nothing was changed): the weights or "
+                f"optimizer state given do not fit this model's: {error}"
             ) from error
         if solve_terminal_cost and self.policy.ensemble.fitted:
             self.policy.fit_terminal_cost()
@@ -1529,7 +1529,18 @@ class PSMPC(BaseAlgorithm):
             cast(io.IOBase, path).seek(rewind)
         # SB3 writes every keyword into the model's __dict__: load(path, horizn=7) planned with the saved horizon
         # and kept a stray attribute, where the constructor raises TypeError.
-        arguments = [name for name in inspect.signature(cls.__init__).parameters if name not in ("self", "policy", "env")]
+        # The named arguments of every constructor from cls up to PSMPC (MPC's own takes **kwargs and passes them on).
+        arguments = sorted(
+            {
+                name
+                for klass in cls.__mro__
+                if isinstance(klass, type) and issubclass(klass, PSMPC)
+                for name, parameter in inspect.signature(klass.__init__).parameters.items()
+                if parameter.kind not in (parameter.VAR_POSITIONAL, parameter.VAR_KEYWORD)
+                and name not in ("self", "policy", "env", "device")
+                and not name.startswith("_")
+            }
+        )
         settable = {*arguments, *(data or {}), "act_with"}
         misspelt = sorted(name for name in kwargs if name not in settable)
         if misspelt:
@@ -1538,6 +1549,8 @@ class PSMPC(BaseAlgorithm):
             meant = {name: difflib.get_close_matches(name, arguments, n=1) for name in misspelt}
             hints = ", ".join(f"{name!r}" + (f" (did you mean {near[0]!r}?)" if near else "") for name, near in meant.items())
             raise TypeError(f"{cls.__name__}.load got keyword arguments that are not {cls.__name__} arguments: {hints}")
+        if "stats_window_size" in kwargs:  # SB3 keeps it as _stats_window_size: written as given, it was never read
+            kwargs["_stats_window_size"] = kwargs.pop("stats_window_size")
         act_with = kwargs.pop("act_with", None)  # a property: SB3 would write it into __dict__, unread
         given_reward_fn = "reward_fn" in (custom_objects or {}) or "reward_fn" in kwargs
         if (data or {}).get("learn_reward") and (data or {}).get("reward_fn") is not None and not given_reward_fn:

@@ -16,7 +16,7 @@ import torch as th
 from conftest import PointEnv, point_reward
 from gymnasium import spaces
 
-from sb3_psmpc import PSMPC
+from sb3_psmpc import MPC, PSMPC
 
 
 class SpaceEnv(gym.Env):
@@ -381,8 +381,15 @@ def test_set_parameters_from_a_file_that_does_not_fit_changes_nothing(saved_mode
         for member in own.infolist():
             source = other_file if member.filename == "policy.model_optimizer.pth" else own
             out.writestr(member, source.read(member.filename))
-    with pytest.raises(RuntimeError, match="optimizer state do not fit"):
+    with pytest.raises(RuntimeError, match="optimizer state given do not fit"):
         PSMPC.load(mixed)
+    # In place: the policy's weights load, then its optimizer's do not; the weights are put back.
+    own = PSMPC("MlpPolicy", "Pendulum-v1", seed=3, **tiny_kwargs)
+    before = {key: value.clone() for key, value in own.policy.state_dict().items()}
+    with pytest.raises(RuntimeError, match="optimizer state given do not fit"):
+        own.set_parameters(str(mixed))
+    assert all(th.equal(value, before[key]) for key, value in own.policy.state_dict().items())
+    assert not all(th.equal(value, PSMPC.load(saved_model).policy.state_dict()[key]) for key, value in before.items())
 
 
 def test_load_refuses_misspelt_keyword_arguments(saved_model) -> None:
@@ -390,6 +397,12 @@ def test_load_refuses_misspelt_keyword_arguments(saved_model) -> None:
     with pytest.raises(TypeError, match=r"'horizn' \(did you mean 'horizon'\?\)"):
         PSMPC.load(saved_model, horizn=7)
     assert PSMPC.load(saved_model, horizon=7).horizon == 7
+    # SB3 keeps this one as _stats_window_size: written as given it was never read.
+    loaded = PSMPC.load(saved_model, env="Pendulum-v1", stats_window_size=5)
+    loaded.learn(1)
+    assert loaded.ep_info_buffer is not None and loaded.ep_info_buffer.maxlen == 5
+    with pytest.raises(TypeError, match=r"'horizn' \(did you mean 'horizon'\?\)"):  # MPC's own __init__ takes **kwargs
+        MPC.load(saved_model, horizn=7)
 
 
 def test_a_wrong_env_is_not_called_a_corrupt_file(saved_model) -> None:

@@ -190,6 +190,11 @@ def test_setting_the_actors_weights_alone_leaves_the_fitted_model_as_it_is(tiny_
     model.set_parameters({"policy": actor_only}, exact_match=False)
     for key, value in ensemble.state_dict().items():
         assert th.equal(value, before[key]), key  # target_std, target_mean, learns_variance were reset to 0 / 1 / True
+    # The input normaliser alone: the fill-in for saves older than the target normaliser reset it too.
+    input_only = {"ensemble.input_mean": before["input_mean"], "ensemble.input_std": before["input_std"]}
+    model.set_parameters({"policy": input_only}, exact_match=False)
+    for key, value in ensemble.state_dict().items():
+        assert th.equal(value, before[key]), key
 
 
 def test_the_fit_that_ends_learn_is_logged_with_its_timestep(tiny_kwargs) -> None:
