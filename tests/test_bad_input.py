@@ -384,11 +384,11 @@ def test_set_parameters_from_a_file_that_does_not_fit_changes_nothing(saved_mode
     with pytest.raises(RuntimeError, match="optimizer state given do not fit"):
         PSMPC.load(mixed)
     # In place: the policy's weights load, then its optimizer's do not; the weights are put back.
-    own = PSMPC("MlpPolicy", "Pendulum-v1", seed=3, **tiny_kwargs)
-    before = {key: value.clone() for key, value in own.policy.state_dict().items()}
+    in_place = PSMPC("MlpPolicy", "Pendulum-v1", seed=3, **tiny_kwargs)
+    before = {key: value.clone() for key, value in in_place.policy.state_dict().items()}
     with pytest.raises(RuntimeError, match="optimizer state given do not fit"):
-        own.set_parameters(str(mixed))
-    assert all(th.equal(value, before[key]) for key, value in own.policy.state_dict().items())
+        in_place.set_parameters(str(mixed))
+    assert all(th.equal(value, before[key]) for key, value in in_place.policy.state_dict().items())
     assert not all(th.equal(value, PSMPC.load(saved_model).policy.state_dict()[key]) for key, value in before.items())
 
 
