@@ -1449,6 +1449,14 @@ class PSMPC(BaseAlgorithm):
         if mismatched:
             # Caught now: the first refit would fail on a reshape, or fit a model of another env.
             raise ValueError(f"The replay buffer in {path} does not fit this model: it has {', '.join(mismatched)}")
+        if buffer.buffer_size != self.buffer_size:
+            # The loaded buffer keeps its own capacity (as in SB3); model.buffer_size said otherwise and was saved so.
+            warnings.warn(
+                f"The replay buffer in {path} holds up to {buffer.buffer_size} transitions per env, not this model's "
+                f"buffer_size={self.buffer_size}: it keeps its own, and model.buffer_size now says so",
+                stacklevel=2,
+            )
+            self.__dict__["buffer_size"] = buffer.buffer_size  # past __setattr__'s guard: the buffer it built is replaced
         self.replay_buffer = buffer
 
     @classmethod

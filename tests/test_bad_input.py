@@ -673,6 +673,11 @@ def test_a_replay_buffer_of_another_env_or_n_envs_is_refused(tiny_kwargs, tmp_pa
     with pytest.raises(ValueError, match="holds a ReplayBuffer, not this package's TransitionBuffer"):
         same.load_replay_buffer(tmp_path / "sac_buffer")
     assert same.replay_buffer.num_transitions() == 60  # the good buffer is kept
+    # A buffer of another capacity keeps its own, as in SB3; model.buffer_size said the constructor's and was saved so.
+    smaller = PSMPC("MlpPolicy", "Pendulum-v1", **{**tiny_kwargs, "buffer_size": 500})
+    with pytest.warns(UserWarning, match="holds up to 1000000 transitions per env, not this model's buffer_size=500"):
+        smaller.load_replay_buffer(tmp_path / "buffer")
+    assert smaller.buffer_size == smaller.replay_buffer.buffer_size == 1_000_000
 
 
 def test_load_refuses_the_settings_the_constructor_refuses(saved_model) -> None:
