@@ -48,15 +48,22 @@ LABEL_WARM_STARTS = ("none", "actor")
 _DTYPES: dict[str, th.dtype | None] = {"auto": None, "float32": th.float32, "bfloat16": th.bfloat16}
 
 
-def zip_member_names(path: Any) -> list[str] | None:
-    """Member names of the zip archive at ``path`` (a path or a file object at the archive's start), or ``None``
-    where it is no zip: tells a model file (SB3's ``data`` and ``policy.pth``) from a policy file (torch's own
-    archive) when either is loaded with the other's ``load``."""
+def zip_members(path: Any) -> list[zipfile.ZipInfo] | None:
+    """The members of the zip archive at ``path`` (a path or a file object at the archive's start), or ``None`` where
+    it is no zip. Their names tell a model file (SB3's ``data`` and ``policy.pth``) from a policy file (torch's own
+    archive) when either is loaded with the other's ``load``; their header offsets tell a whole archive from one that
+    ``zipfile`` found inside a file cut short."""
     try:
         with zipfile.ZipFile(path) as archive:
-            return archive.namelist()
+            return archive.infolist()
     except (zipfile.BadZipFile, OSError, ValueError):
         return None
+
+
+def zip_member_names(path: Any) -> list[str] | None:
+    """The names of :func:`zip_members`, or ``None`` where ``path`` is no zip."""
+    members = zip_members(path)
+    return None if members is None else [member.filename for member in members]
 
 
 def load_policy_file(cls: type[BasePolicy], path: Any, device: th.device | str = "auto") -> BasePolicy:

@@ -36,7 +36,15 @@ from stable_baselines3.common.vec_env import VecEnv
 from sb3_psmpc.buffers import LabelChunk, TransitionBuffer, Transitions
 from sb3_psmpc.dynamics import MIN_FIT_TRANSITIONS, check_fit_options, is_count
 from sb3_psmpc.planning import cpu_has_native_bf16, resolve_terminal_cost
-from sb3_psmpc.policies import EXPLORATIONS, LABEL_WARM_STARTS, ActorPolicy, MPCPolicy, PlanState, zip_member_names
+from sb3_psmpc.policies import (
+    EXPLORATIONS,
+    LABEL_WARM_STARTS,
+    ActorPolicy,
+    MPCPolicy,
+    PlanState,
+    zip_member_names,
+    zip_members,
+)
 from sb3_psmpc.rewards import (
     GoalEnvReward,
     RewardSpec,
@@ -1542,7 +1550,7 @@ class PSMPC(BaseAlgorithm):
             {
                 name
                 for klass in cls.__mro__
-                if isinstance(klass, type) and issubclass(klass, PSMPC)
+                if issubclass(klass, PSMPC)
                 for name, parameter in inspect.signature(klass.__init__).parameters.items()
                 if parameter.kind not in (parameter.VAR_POSITIONAL, parameter.VAR_KEYWORD)
                 and name not in ("self", "policy", "env", "device")
@@ -1588,14 +1596,9 @@ class PSMPC(BaseAlgorithm):
         archive format, which is a zip too, but without a model's ``data``."""
         if rewind is not None:
             cast(io.IOBase, path).seek(rewind)
-        try:
-            with zipfile.ZipFile(path) as archive:  # type: ignore[arg-type]
-                members = archive.infolist()
-        except (zipfile.BadZipFile, OSError, ValueError):
-            return
-        finally:
-            if rewind is not None:
-                cast(io.IOBase, path).seek(rewind)
+        members = zip_members(path) or []
+        if rewind is not None:
+            cast(io.IOBase, path).seek(rewind)
         names = [member.filename for member in members]
         # A model file cut short can end with a whole policy.pth, itself a torch zip: zipfile then finds that inner
         # archive's end record and opens it, which starts past the file's start (a real policy file starts at it).

@@ -56,12 +56,14 @@ def fit_linear_dynamics(
         # Fewer rows than unknowns, or a column of zeros, is rank deficient outright (the SVD of a short matrix has
         # no zero among its min(N, n + m) values).
         norms = np.linalg.norm(z, axis=0)
-        full = z.shape[0] >= z.shape[1] and norms.all()
-        singular = np.linalg.svd(z / np.where(norms > 0.0, norms, 1.0), compute_uv=False) if full else np.array([1.0, 0.0])
-        if singular[-1] < np.sqrt(np.finfo(np.float64).eps) * singular[0]:
+        ratio = 0.0
+        if z.shape[0] >= z.shape[1] and norms.all():
+            singular = np.linalg.svd(z / norms, compute_uv=False)
+            ratio = singular[-1] / singular[0]
+        if ratio < np.sqrt(np.finfo(np.float64).eps):
             raise ValueError(
                 "data is not persistently exciting: [x, u] is rank deficient or nearly so "
-                f"(smallest / largest singular value of its unit-norm columns {singular[-1] / singular[0]:.1e}); "
+                f"(smallest / largest singular value of its unit-norm columns {ratio:.1e}); "
                 "use ridge > 0 or more varied data (e.g. exploration noise added to the actions)"
             )
     w, *_ = np.linalg.lstsq(z, y, rcond=None)  # z @ w ~ y, so w = [A' B']^T
