@@ -564,16 +564,20 @@ def colored_noise(
     n_freq = freqs.shape[0]
     real = th.randn(*lead, act_dim, n_freq, generator=generator, device=device)
     imag = th.randn(*lead, act_dim, n_freq, generator=generator, device=device)
+    # irfft keeps only the real part of the DC term (and of the Nyquist term for an even horizon): that part gets
+    # the power the dropped imaginary part would have carried, or those frequencies sit at half the 1/f^beta curve
+    # (and beta=0 is anti-correlated across steps, not white). `colorednoise`, which iCEM uses, does the same.
+    real_only = [0, n_freq - 1] if horizon % 2 == 0 else [0]
+    real[..., real_only] *= math.sqrt(2.0)
+    imag[..., real_only] = 0.0
     spectrum = (real + 1j * imag) * scale
     signal = th.fft.irfft(spectrum, n=horizon, dim=-1)
-    # Divide by the process's own std, the same at every step (as the `colorednoise` package that iCEM uses does),
-    # not by each sample's std over its few steps: that ratio has heavy tails at short horizons (std 1.5 and 2.3%
-    # beyond 3 sigma for white noise over 3 steps; Cauchy-like over 2). irfft keeps only the real part of the DC
-    # term (and of the Nyquist term for an even horizon), each other frequency enters twice (Hermitian symmetry).
+    # Divide by the process's own std, the same at every step (as `colorednoise` does), not by each sample's std
+    # over its few steps: that ratio has heavy tails at short horizons (std 1.5 and 2.3% beyond 3 sigma for white
+    # noise over 3 steps; Cauchy-like over 2). A real-only term enters the signal once with variance 2 scale^2,
+    # every other frequency twice (Hermitian symmetry), 4 scale^2.
     weight = th.full((n_freq,), 4.0, device=device)
-    weight[0] = 1.0
-    if horizon % 2 == 0:
-        weight[-1] = 1.0
+    weight[real_only] = 2.0
     signal = signal * (horizon / th.sqrt((weight * scale**2).sum()))
     return signal.transpose(-1, -2).contiguous()
 

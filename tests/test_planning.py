@@ -170,6 +170,30 @@ def test_colored_noise_has_standard_normal_marginals_at_any_horizon(beta: float,
     assert float((noise.abs() > 3.0).float().mean()) < 0.0045
 
 
+@pytest.mark.parametrize("horizon", [3, 4, 30])
+def test_white_colored_noise_is_uncorrelated_across_steps_and_red_noise_keeps_its_dc_power(horizon: int) -> None:
+    """irfft drops the imaginary part of the DC (and an even horizon's Nyquist) term: without making up its power,
+    beta=0 was anti-correlated across steps (-0.33 between steps 0 and 2 at horizon 4) and a sequence's mean had
+    half a white sequence's variance, so iCEM under-explored constant action offsets."""
+    n = 40000
+    white = colored_noise(0.0, (n, 1), horizon, th.Generator().manual_seed(0))[..., 0]
+    corr = th.corrcoef(white.T)
+    off_diagonal = corr - th.diag(th.diagonal(corr))
+    assert float(off_diagonal.abs().max()) < 0.03
+    assert abs(float(white.mean(dim=1).var()) * horizon - 1.0) < 0.05
+    # beta=2.5: the DC term's share of the variance is its 1/f^beta weight's, 2 s0^2 / sum(weights * s^2).
+    red = colored_noise(2.5, (n, 1), horizon, th.Generator().manual_seed(1))[..., 0]
+    freqs = th.fft.rfftfreq(horizon, dtype=th.float64)
+    freqs[0] = 1.0 / horizon
+    power = freqs**-2.5
+    weight = th.full_like(power, 4.0)
+    weight[0] = 2.0
+    if horizon % 2 == 0:
+        weight[-1] = 2.0
+    dc_share = float(2.0 * power[0] / (weight * power).sum())
+    assert abs(float(red.mean(dim=1).var()) - dc_share) < 0.05 * dc_share
+
+
 def test_icem_searches_at_horizon_one() -> None:
     """One time step has no spectrum: the noise is white there, never NaN (which scored every sample -1e10)."""
     noise = colored_noise(2.5, (50, 2), 1, th.Generator().manual_seed(0))
