@@ -369,6 +369,8 @@ class MPCPolicy(BasePolicy):
 
     def state_fits(self, state: PlanState) -> bool:
         """Whether a plan state has the shapes this planner's own (:meth:`initial_state`) has, for its envs."""
+        if len(state) != 3:
+            return False
         n, horizon, kept = len(state[0]), self.planner.horizon, self.planner.optimizer.kept_count
         expected = ((n, horizon, self.action_dim), (n,), (n, kept, horizon, self.action_dim))
         return all(np.shape(part) == shape for part, shape in zip(state, expected))
@@ -407,6 +409,13 @@ class MPCPolicy(BasePolicy):
             raise ValueError(f"Observation of env(s) {bad} holds NaN or inf: {obs[bad]}")
         if state is None:
             state = self.initial_state(n_envs)
+        if not isinstance(state, (tuple, list)) or len(state) != 3:
+            # (zip in state_fits stops at the shorter of two sequences: an LSTM's (h, c) passed its check.)
+            raise ValueError(
+                f"The plan state must be the (plan_mean, member, kept_elites) triple that predict returns, got "
+                f"{type(state).__name__} of {len(state) if isinstance(state, (tuple, list)) else 'no'} parts. "
+                "Pass state=None to start afresh"
+            )
         if len(state[0]) != n_envs:
             raise ValueError(f"The plan state is for {len(state[0])} envs but {n_envs} observations were given")
         if not self.state_fits(state):

@@ -325,6 +325,12 @@ class PSMPC(BaseAlgorithm):
                 f"{name} is built into this model's planner and networks when it is made: setting it now would not "
                 f"change how it plans, only what save() writes. {how}"
             )
+        if name == "exploration" and "policy" in self.__dict__:
+            # The policy plans deterministic=False as its own exploration says (model.policy.predict, evaluate_policy
+            # on model.policy, model.policy.save): keep the two one setting.
+            if value not in EXPLORATIONS:
+                raise ValueError(f"exploration must be one of {EXPLORATIONS}, got {value!r}")
+            self.policy.exploration = value
         super().__setattr__(name, value)
 
     def __init__(
@@ -404,7 +410,9 @@ class PSMPC(BaseAlgorithm):
             policy,
             env,
             learning_rate=learning_rate,
-            policy_kwargs=policy_kwargs,
+            # A copy: the caller's dict (load_hyperparams' result, reused for a second model) changed afterwards would
+            # change what save() writes but not how this model plans, the same split __setattr__ refuses.
+            policy_kwargs=copy.deepcopy(policy_kwargs),
             stats_window_size=stats_window_size,
             tensorboard_log=tensorboard_log,
             verbose=verbose,
@@ -1311,9 +1319,6 @@ class PSMPC(BaseAlgorithm):
         if self._act_with == "actor":
             assert self.policy.actor is not None
             return self.policy.actor.predict(observation, state, episode_start, deterministic)
-        # deterministic=False explores as this model does: an exploration set after construction (e.g. "none" on a
-        # loaded PSMPC, as MPC.load suggests) holds here too.
-        self.policy.exploration = self.exploration
         return self.policy.predict(observation, state, episode_start, deterministic)
 
     def _flatten_goal_obs(self, observation: dict[str, np.ndarray]) -> np.ndarray:

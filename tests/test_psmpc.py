@@ -534,12 +534,33 @@ def test_stochastic_predict_explores_as_the_model_does(tiny_kwargs) -> None:
     expected, _ = model.policy.plan(obs, (mean, np.array([2]), elites), np.array([False]), thompson=True)
     assert per_member[2] == pytest.approx(float(expected.ravel()[0]))
     model.exploration = "none"
+    # model.policy follows at once: its own predict, evaluate_policy on it and its save file (before, only after a
+    # model.predict had copied the setting over).
+    _, state = model.policy.predict(obs, episode_start=np.array([True]), deterministic=False)
+    assert state is not None and state[1].tolist() == [-1]
     _, state = model.predict(obs, episode_start=np.array([True]), deterministic=False)
     assert state is not None and state[1].tolist() == [-1]
+    with pytest.raises(ValueError, match="exploration must be one of"):
+        model.exploration = "ucb"
+    assert model.exploration == model.policy.exploration == "none"
     mpc = MPC("MlpPolicy", "Pendulum-v1", seed=0, **kwargs)
     mpc.learn(60)
     _, state = mpc.predict(obs, episode_start=np.array([True]), deterministic=False)
     assert state is not None and state[1].tolist() == [-1]
+
+
+def test_a_state_of_another_number_of_parts_is_refused_by_name(tiny_kwargs) -> None:
+    """An LSTM's (h, c) or a truncated plan state passed state_fits' zip (it stops at the shorter sequence) and
+    failed later in an unpacking error that named nothing."""
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, **tiny_kwargs)
+    obs = np.array([[0.3, -0.9, 0.4]], dtype=np.float32)
+    _, state = model.predict(obs, episode_start=np.array([True]), deterministic=True)
+    assert state is not None
+    wrong_states: list[Any] = [state[:2], (*state, state[2])]
+    for wrong in wrong_states:
+        assert not model.policy.state_fits(wrong)
+        with pytest.raises(ValueError, match=r"\(plan_mean, member, kept_elites\) triple"):
+            model.predict(obs, state=wrong, episode_start=np.array([False]), deterministic=True)
 
 
 def test_predict_state_warm_start_and_determinism(tiny_kwargs) -> None:
@@ -845,6 +866,20 @@ def test_planner_options_of_policy_kwargs_survive_save_load(tiny_kwargs, tmp_pat
     without_options = {k: v for k, v in model.policy_kwargs.items() if k != "optimizer_kwargs"}
     shooting = PSMPC.load(path, optimizer="random", custom_objects={"policy_kwargs": without_options})
     assert type(shooting.policy.planner.optimizer).__name__ == "RandomShootingOptimizer"
+
+
+def test_the_callers_policy_kwargs_changed_after_construction_change_neither_the_model_nor_its_save_file(
+    tiny_kwargs, tmp_path
+) -> None:
+    policy_kwargs = tiny_kwargs["policy_kwargs"]
+    model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, **tiny_kwargs)
+    net_arch = list(model.policy.net_arch)
+    policy_kwargs["warm_start"] = False  # e.g. load_hyperparams' dict reused for a second model
+    policy_kwargs["net_arch"] = [16]
+    assert model.policy_kwargs.get("warm_start", True) is True
+    model.save(tmp_path / "m.zip")
+    loaded = PSMPC.load(tmp_path / "m.zip")  # the old code saved net_arch [16]: the weights no longer fitted
+    assert loaded.policy.warm_start is True and list(loaded.policy.net_arch) == net_arch
 
 
 def test_policy_kwargs_that_psmpc_builds_itself_are_refused_not_silently_used(tiny_kwargs, tmp_path) -> None:
