@@ -9,6 +9,7 @@ terminal.
 
 from __future__ import annotations
 
+import math
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -18,13 +19,29 @@ __all__ = ["LabelChunk", "TransitionBuffer", "Transitions"]
 
 
 class Transitions(NamedTuple):
-    """Flat arrays of every stored transition, oldest first within each env."""
+    """Flat arrays of every stored transition, oldest first within each env.
+
+    ``holdout_keys``: one number in [0, 1) per transition, fixed for as long as it is stored (a function of its
+    slot), which the model's fit splits holdout from training rows by (``ProbabilisticEnsemble.fit``).
+    """
 
     obs: np.ndarray
     actions: np.ndarray
     next_obs: np.ndarray
     rewards: np.ndarray
     terminated: np.ndarray
+    holdout_keys: np.ndarray | None = None
+
+
+#: Weyl-sequence step (the golden ratio's fractional part): slot k's key frac((k + 1) * step) spreads any run of
+#: consecutive slots evenly over [0, 1), so about the holdout ratio of every episode is held out, with no RNG drawn.
+_KEY_STEP = (math.sqrt(5.0) - 1.0) / 2.0
+
+
+def slot_holdout_keys(buffer_size: int, n_envs: int) -> np.ndarray:
+    """``(buffer_size, n_envs)`` keys in [0, 1), one per slot of a ring buffer (see :class:`Transitions`)."""
+    slots = np.arange(buffer_size, dtype=np.float64)[:, None] * n_envs + np.arange(n_envs, dtype=np.float64) + 1.0
+    return np.mod(slots * _KEY_STEP, 1.0)
 
 
 class LabelChunk(NamedTuple):
@@ -126,7 +143,8 @@ class TransitionBuffer(ReplayBuffer):
         kept = ~flat(self.lost).reshape(-1)
         if not kept.any():
             raise ValueError("Every stored transition is marked lost: collect transitions before fitting the model")
-        return Transitions(obs[kept], actions[kept], next_obs[kept], rewards[kept], terminated[kept])
+        keys = flat(slot_holdout_keys(self.buffer_size, self.n_envs)).reshape(-1)
+        return Transitions(obs[kept], actions[kept], next_obs[kept], rewards[kept], terminated[kept], keys[kept])
 
     def recent_episodes(self, max_states: int) -> list[np.ndarray]:
         """The observations of the most recent episodes, oldest first, each ``(T_i, obs_dim)`` in time order, with at

@@ -523,6 +523,7 @@ class ProbabilisticEnsemble(nn.Module):
         rng: np.random.Generator | None = None,
         selection: str = "mse",
         standardize_targets: bool = True,
+        holdout_keys: np.ndarray | None = None,
     ) -> FitReport:
         """Fit all members on the transitions, with a held-out split and early stopping.
 
@@ -546,6 +547,12 @@ class ProbabilisticEnsemble(nn.Module):
             mbrl-lib) or ``"nll"`` (the Gaussian NLL: it also judges the predicted variance)
         :param standardize_targets: train on per-dim standardised targets (folded back exactly for planning);
             ``False`` trains on raw deltas (mean 0 / std 1 in the target normaliser)
+        :param holdout_keys: ``(N,)`` numbers in [0, 1), one per transition, that fix its split across refits: the
+            rows whose key is below ``holdout_ratio`` are held out (the ``max_holdout`` smallest keys of them), the
+            others trained on. ``None``: a fresh random split of this fit. A refit's fresh split scored the previous
+            weights (a candidate: a member keeps them when no epoch improves) on rows most of which they had trained
+            on, so members kept their previous weights refit after refit and the model stopped taking in new data.
+            ``PSMPC`` passes the keys of its buffer's slots (:class:`~sb3_psmpc.buffers.Transitions`)
         """
         check_fit_options(loss_type, selection, holdout_ratio, patience)
         for name, count, least in (("epochs", epochs, 0), ("batch_size", batch_size, 1), ("max_holdout", max_holdout, 0)):
@@ -592,6 +599,10 @@ class ProbabilisticEnsemble(nn.Module):
                     f"{name} hold values beyond the model's float32 range (|x| up to {_FLOAT32_HALF_MAX:.1e}, half of "
                     "float32's maximum): refusing to fit on them"
                 )
+        if holdout_keys is not None:
+            keys = np.asarray(holdout_keys, dtype=np.float64)
+            if keys.shape not in ((n,), (n, 1)) or not bool(((keys >= 0.0) & (keys < 1.0)).all()):
+                raise ValueError(f"holdout_keys must be {n} numbers in [0, 1), one per transition, got shape {keys.shape}")
         previous = [self.input_mean.clone(), self.input_std.clone(), self.target_mean.clone(), self.target_std.clone()]
         self.fit_normalizer(obs, actions)
         if standardize_targets:
@@ -602,9 +613,19 @@ class ProbabilisticEnsemble(nn.Module):
         if self.fitted:
             self._keep_mean_function(*previous)
 
-        permutation = rng.permutation(n)
-        n_holdout = min(int(n * holdout_ratio), max_holdout) if n >= 10 else 0
-        holdout_idx, train_idx = permutation[:n_holdout], permutation[n_holdout:]
+        if holdout_keys is None:
+            permutation = rng.permutation(n)
+            n_holdout = min(int(n * holdout_ratio), max_holdout) if n >= 10 else 0
+            holdout_idx, train_idx = permutation[:n_holdout], permutation[n_holdout:]
+        else:
+            keys = np.asarray(holdout_keys, dtype=np.float64).reshape(-1)
+            held = np.flatnonzero(keys < holdout_ratio) if n >= 10 else np.zeros(0, dtype=np.int64)
+            # The smallest keys: as the buffer grows the cut only falls, so no row trained on joins a later holdout.
+            held = held[np.argsort(keys[held], kind="stable")[:max_holdout]]
+            is_held = np.zeros(n, dtype=bool)
+            is_held[held] = True
+            holdout_idx, train_idx = np.flatnonzero(is_held), rng.permutation(np.flatnonzero(~is_held))
+            n_holdout = len(holdout_idx)
         inputs = self.normalize(
             th.as_tensor(obs, dtype=th.float32, device=device), th.as_tensor(actions, dtype=th.float32, device=device)
         )
@@ -648,7 +669,8 @@ class ProbabilisticEnsemble(nn.Module):
         epoch_losses: list[float] = []
         epochs_run = 0
         for epoch in range(epochs):
-            shuffled = member_rows[:, th.randperm(n_train, device=device)]
+            # From rng, as the split and the bootstrap are: fit(rng=...) alone fixes the result (torch's global RNG did).
+            shuffled = member_rows[:, th.as_tensor(rng.permutation(n_train), device=device)]
             batch_losses = []
             for start_col in range(0, n_train, batch_size):
                 rows = train_idx_t[shuffled[:, start_col : start_col + batch_size]]

@@ -1046,6 +1046,7 @@ class PSMPC(BaseAlgorithm):
             selection=self.model_selection,
             standardize_targets=self.standardize_targets,
             rng=np.random.default_rng(np.random.randint(2**31 - 1)),
+            holdout_keys=data.holdout_keys,
         )
         self.policy.set_training_mode(False)
         terminal_cost_solved = self.policy.fit_terminal_cost()
@@ -1082,7 +1083,10 @@ class PSMPC(BaseAlgorithm):
             raise ValueError(
                 f"fit_filter kept {int(keep.sum())} of {n} transitions: a fit needs at least {MIN_FIT_TRANSITIONS}"
             )
-        return Transitions(*(field[keep] for field in data))
+        keys = None if data.holdout_keys is None else data.holdout_keys[keep]
+        return Transitions(
+            data.obs[keep], data.actions[keep], data.next_obs[keep], data.rewards[keep], data.terminated[keep], keys
+        )
 
     def _check_known_reward(self, data: Transitions) -> None:
         """Warn when the reward looked up by env id does not give the rewards the env returned.

@@ -300,6 +300,35 @@ def test_fit_refuses_non_finite_data_and_bad_split_settings() -> None:
         ens.fit(obs, act, next_obs, epochs=1, loss_type="mse", selection="nll")
 
 
+def test_holdout_keys_fix_the_split_and_rng_alone_fixes_the_fit() -> None:
+    """The rows whose key is below holdout_ratio are the holdout, whatever the rng: rows with keys below 0.1 carry
+    targets 100 off, so only a holdout of exactly those rows scores an MSE of ~1e4 (a random split of 10%: ~1e3)."""
+    obs, act, next_obs = _transitions(400)
+    keys = np.random.default_rng(3).random(400)
+    corrupt = next_obs.copy()
+    corrupt[keys < 0.1] += 100.0
+    for seed in (0, 1):
+        ens = ProbabilisticEnsemble(3, 2, ensemble_size=2, hidden_sizes=(16,))
+        report = ens.fit(obs, act, corrupt, epochs=3, rng=np.random.default_rng(seed), holdout_keys=keys)
+        assert report.n_holdout == int((keys < 0.1).sum())
+        assert report.holdout_mse > 5e3
+    ens = ProbabilisticEnsemble(3, 2, ensemble_size=2, hidden_sizes=(16,))
+    report = ens.fit(obs, act, corrupt, epochs=3, max_holdout=10, holdout_keys=keys)
+    assert report.n_holdout == 10 and report.holdout_mse > 5e3  # the cap keeps some of those rows, never others
+    for bad in (keys[:-1], np.where(keys < 0.5, keys, 1.0)):
+        with pytest.raises(ValueError, match="holdout_keys must be 400 numbers in"):
+            ens.fit(obs, act, next_obs, epochs=1, holdout_keys=bad)
+    # The epochs' minibatch order comes from rng too: torch's global RNG no longer changes the result.
+    first = ProbabilisticEnsemble(3, 2, ensemble_size=2, hidden_sizes=(16,))
+    second = ProbabilisticEnsemble(3, 2, ensemble_size=2, hidden_sizes=(16,))
+    second.load_state_dict(first.state_dict())
+    for torch_seed, ens in ((0, first), (1, second)):
+        th.manual_seed(torch_seed)
+        ens.fit(obs, act, next_obs, epochs=2, rng=np.random.default_rng(5))
+    for a, b in zip(first.parameters(), second.parameters()):
+        assert th.equal(a, b)
+
+
 def test_fit_refuses_mismatched_shapes_values_beyond_float32_and_bad_rates() -> None:
     obs, act, next_obs = _transitions(200)
     ens = ProbabilisticEnsemble(3, 2, ensemble_size=2, hidden_sizes=(16,), learn_reward=True)

@@ -822,6 +822,31 @@ def test_a_load_that_goes_on_with_the_episode_keeps_its_thompson_member_and_plan
     assert reset._plan_state is not None and int(reset._plan_state[1][0]) >= 0
 
 
+def test_no_transition_trained_on_by_one_refit_is_held_out_by_a_later_one(tiny_kwargs, monkeypatch) -> None:
+    """Each refit drew a fresh random holdout, ~90% of it rows the previous weights had trained on; those weights
+    are a candidate of early stopping, so they won on that flattered score and members kept them refit after refit
+    (Pusher-v5: all 5 members in most refits after ~2,000 steps). The buffer's keys fix each transition's split for
+    as long as it is stored, also across the ring buffer's wrap and with several envs."""
+    env = make_vec_env(lambda: gym.make("Pendulum-v1", max_episode_steps=25), n_envs=2, seed=0)
+    model = PSMPC("MlpPolicy", env, seed=0, buffer_size=160, **{**tiny_kwargs, "train_freq": 2})
+    ensemble = model.policy.ensemble
+    original_fit = ensemble.fit
+    splits: list[tuple[set[bytes], set[bytes]]] = []
+
+    def spy(obs, actions, next_obs, *args, holdout_keys=None, **kwargs):  # type: ignore[no-untyped-def]
+        assert holdout_keys is not None and len(holdout_keys) == len(obs)
+        rows = [o.tobytes() + a.tobytes() for o, a in zip(obs, actions)]
+        held = holdout_keys < kwargs["holdout_ratio"]
+        splits.append(({r for r, h in zip(rows, held) if h}, {r for r, h in zip(rows, held) if not h}))
+        return original_fit(obs, actions, next_obs, *args, holdout_keys=holdout_keys, **kwargs)
+
+    monkeypatch.setattr(ensemble, "fit", spy)
+    model.learn(300)  # 160 slots: the ring buffer wraps
+    assert len(splits) >= 3 and all(held for held, _ in splits)
+    for (_, trained), (held, _) in zip(splits, splits[1:]):
+        assert not trained & held
+
+
 def test_each_refit_uses_the_models_weight_decay_also_after_load(tiny_kwargs, tmp_path) -> None:
     """The Adam of the policy (restored on load, with its moments) kept the weight decay it was built with:
     PSMPC.load(path, weight_decay=0.0) reported 0.0 and refitted with the saved 5e-5."""
