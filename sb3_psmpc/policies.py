@@ -622,7 +622,8 @@ class MPCPolicy(BasePolicy):
         action, next_state = self.plan(obs, state, episode_start, deterministic, thompson)  # type: ignore[arg-type]
         if not vectorized:
             action = action[0]
-        return action, next_state
+        # The space's dtype, as SB3's predict gives (SAC: float64 for a float64 Box); the planner works in float32.
+        return action.astype(self.action_space.dtype, copy=False), next_state
 
 
 class ActorPolicy(BasePolicy):
@@ -828,7 +829,7 @@ class ActorPolicy(BasePolicy):
             and obs_shape is not None
             and (observation.shape == obs_shape or observation.shape[1:] == obs_shape)
         ):
-            return self._numpy_action(observation), state
+            return self._numpy_action(observation).astype(self.action_space.dtype, copy=False), state
         return super().predict(observation, state, episode_start, deterministic)
 
     def _apply(self, fn, recurse=True):  # type: ignore[no-untyped-def]

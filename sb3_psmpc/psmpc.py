@@ -1466,14 +1466,18 @@ class PSMPC(BaseAlgorithm):
         if mismatched:
             # Caught now: the first refit would fail on a reshape, or fit a model of another env.
             raise ValueError(f"The replay buffer in {path} does not fit this model: it has {', '.join(mismatched)}")
-        if buffer.buffer_size != self.buffer_size:
+        # SB3 splits buffer_size over the envs (buffer.buffer_size is per env), so compare per env: a model of
+        # 2 envs and its own buffer differ by 2x in the totals.
+        if buffer.buffer_size != max(self.buffer_size // buffer.n_envs, 1):
             # The loaded buffer keeps its own capacity (as in SB3); model.buffer_size said otherwise and was saved so.
+            total = buffer.buffer_size * buffer.n_envs
             warnings.warn(
-                f"The replay buffer in {path} holds up to {buffer.buffer_size} transitions per env, not this model's "
-                f"buffer_size={self.buffer_size}: it keeps its own, and model.buffer_size now says so",
+                f"The replay buffer in {path} holds up to {buffer.buffer_size} transitions per env ({total} over its "
+                f"{buffer.n_envs} envs), not this model's buffer_size={self.buffer_size}: it keeps its own, and "
+                "model.buffer_size now says so",
                 stacklevel=2,
             )
-            self.__dict__["buffer_size"] = buffer.buffer_size  # past __setattr__'s guard: the buffer it built is replaced
+            self.__dict__["buffer_size"] = total  # past __setattr__'s guard: the buffer it built is replaced
         self.replay_buffer = buffer
 
     @classmethod

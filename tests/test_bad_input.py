@@ -6,6 +6,7 @@ import copy
 import io
 import json
 import threading
+import warnings
 import zipfile
 from typing import Any
 
@@ -675,9 +676,23 @@ def test_a_replay_buffer_of_another_env_or_n_envs_is_refused(tiny_kwargs, tmp_pa
     assert same.replay_buffer.num_transitions() == 60  # the good buffer is kept
     # A buffer of another capacity keeps its own, as in SB3; model.buffer_size said the constructor's and was saved so.
     smaller = PSMPC("MlpPolicy", "Pendulum-v1", **{**tiny_kwargs, "buffer_size": 500})
-    with pytest.warns(UserWarning, match="holds up to 1000000 transitions per env, not this model's buffer_size=500"):
+    with pytest.warns(
+        UserWarning,
+        match=r"holds up to 1000000 transitions per env \(1000000 over its 1 envs\), not this model.s buffer_size=500",
+    ):
         smaller.load_replay_buffer(tmp_path / "buffer")
     assert smaller.buffer_size == smaller.replay_buffer.buffer_size == 1_000_000
+    # SB3 splits buffer_size over the envs: a 2-env model's own buffer (500 per env of 1,000) is no other capacity.
+    two = PSMPC("MlpPolicy", make_vec_env("Pendulum-v1", n_envs=2), **{**tiny_kwargs, "buffer_size": 1000})
+    two.save_replay_buffer(tmp_path / "two")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        two.load_replay_buffer(tmp_path / "two")
+    assert two.buffer_size == 1000
+    other = PSMPC("MlpPolicy", make_vec_env("Pendulum-v1", n_envs=2), **{**tiny_kwargs, "buffer_size": 600})
+    with pytest.warns(UserWarning, match=r"holds up to 500 transitions per env \(1000 over its 2 envs\)"):
+        other.load_replay_buffer(tmp_path / "two")
+    assert other.buffer_size == 1000
 
 
 def test_load_refuses_the_settings_the_constructor_refuses(saved_model) -> None:

@@ -549,6 +549,19 @@ def test_stochastic_predict_explores_as_the_model_does(tiny_kwargs) -> None:
     assert state is not None and state[1].tolist() == [-1]
 
 
+def test_actions_come_back_in_the_action_spaces_dtype_as_sacs_do(tiny_kwargs) -> None:
+    env = PointEnv()
+    env.action_space = spaces.Box(-1.0, 1.0, (1,), np.float64)
+    model = PSMPC("MlpPolicy", env, seed=0, reward_fn=point_reward, **tiny_kwargs)
+    model.learn(60)
+    obs = np.array([0.2, -0.1], dtype=np.float32)
+    for deterministic in (True, False):
+        action, _ = model.predict(obs, deterministic=deterministic)
+        assert action.dtype == np.float64 and action.shape == (1,)  # was float32
+        actions, _ = model.predict(obs[None].repeat(2, axis=0), deterministic=deterministic)
+        assert actions.dtype == np.float64 and actions.shape == (2, 1)
+
+
 def test_a_state_of_another_number_of_parts_is_refused_by_name(tiny_kwargs) -> None:
     """An LSTM's (h, c) or a truncated plan state passed state_fits' zip (it stops at the shorter sequence) and
     failed later in an unpacking error that named nothing."""
