@@ -1242,6 +1242,11 @@ class PSMPC(BaseAlgorithm):
         # the advanced clock would leave label_max_age=1 with nothing to fit on).
         if fresh:
             self.policy.actor = ActorPolicy(**self.policy.actor._get_constructor_parameters()).to(self.device)
+        elif fit_on == "final":
+            # A new label set: Adam's moments from the earlier fits' labels sent the first steps far off (Pendulum,
+            # 300 final labels: NLL 0.83 -> 1.43 over 4 epochs; 0.83 -> 0.73 with fresh moments). Restart them.
+            actor = self.policy.actor
+            actor.optimizer = th.optim.Adam(actor.parameters(), lr=actor.learning_rate)
         chunks = self.replay_buffer.label_chunks
         nll, n_states = self._fit_actor_on(chunks[-1:] if fit_on == "final" else chunks)
         self._actor_fits += 1
