@@ -663,6 +663,10 @@ class ProbabilisticEnsemble(nn.Module):
                 return self._nll_terms(logvar, (mean - eval_out) ** 2).mean(dim=(1, 2))
 
         best_scores = holdout_scores()
+        # Patience counts 1% improvements (PETS, mbrl-lib) on its own reference; the kept epoch is each member's
+        # lowest score. When the kept epoch needed the 1% too, a converged model's refits, whose new data move the
+        # holdout by less, kept every member's previous weights refit after refit (Pusher-v5: all 5 in most refits).
+        patience_scores = best_scores.clone()
         best_state = copy.deepcopy(self.state_dict())
         best_epoch = [0] * self.ensemble_size
         epochs_since_improvement = 0
@@ -682,17 +686,20 @@ class ProbabilisticEnsemble(nn.Module):
             epochs_run = epoch + 1
             epoch_losses.append(float(th.stack(batch_losses).mean()) / self.ensemble_size)
             scores = holdout_scores()
-            # Relative improvement; the NLL may be negative, hence the magnitude in the denominator.
-            improved = (best_scores - scores) / best_scores.abs().clamp_min(1e-12) > 0.01
-            if bool(improved.any()):
-                epochs_since_improvement = 0
+            better = scores < best_scores
+            if bool(better.any()):
                 state = self.state_dict()
-                for m in th.nonzero(improved).flatten().tolist():
+                for m in th.nonzero(better).flatten().tolist():
                     best_epoch[m] = epochs_run
                     for key in best_state:
                         if key.startswith(("weights.", "biases.")):
                             best_state[key][m] = state[key][m].detach().clone()
-                best_scores = th.where(improved, scores, best_scores)
+                best_scores = th.where(better, scores, best_scores)
+            # Relative improvement; the NLL may be negative, hence the magnitude in the denominator.
+            improved = (patience_scores - scores) / patience_scores.abs().clamp_min(1e-12) > 0.01
+            if bool(improved.any()):
+                epochs_since_improvement = 0
+                patience_scores = th.where(improved, scores, patience_scores)
             else:
                 epochs_since_improvement += 1
             if epochs_since_improvement >= patience:

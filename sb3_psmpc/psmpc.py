@@ -1064,8 +1064,8 @@ class PSMPC(BaseAlgorithm):
         self.logger.record("train/epistemic_std", report.epistemic_std)
         self.logger.record("train/aleatoric_std", report.aleatoric_std)
         self.logger.record("train/model_epochs", report.epochs)
-        # Members no epoch improved by 1% on this refit's holdout keep their previous weights: many of them, refit
-        # after refit, means the model stopped taking in new data.
+        # Members no epoch improved on this refit's holdout keep their previous weights: many of them, refit after
+        # refit, means the model stopped taking in new data.
         self.logger.record("train/members_kept_previous", sum(epoch == 0 for epoch in report.best_epoch_per_member))
         self.logger.record("train/fit_time", report.seconds)
         self.logger.record("train/n_transitions", report.n_train + report.n_holdout)

@@ -329,6 +329,21 @@ def test_holdout_keys_fix_the_split_and_rng_alone_fixes_the_fit() -> None:
         assert th.equal(a, b)
 
 
+def test_a_refit_that_improves_the_holdout_by_less_than_1_percent_keeps_its_trained_weights() -> None:
+    """Patience counts 1% improvements, but the kept epoch is each member's best: a refit whose epochs each improved
+    the holdout a little (a converged model given a little new data) kept every member's previous weights."""
+    obs, act, next_obs = linear_data(600, 0.05)
+    keys = np.random.default_rng(0).random(600)
+    ens = ProbabilisticEnsemble(2, 1, ensemble_size=3, hidden_sizes=(32, 32))
+    ens.fit(obs, act, next_obs, epochs=3, rng=np.random.default_rng(0), holdout_keys=keys)
+    # A tiny rate: every epoch improves the holdout, none by 1%, so patience stops the refit after 5 epochs.
+    report = ens.fit(
+        obs, act, next_obs, epochs=30, learning_rate=1e-6, patience=5, rng=np.random.default_rng(1), holdout_keys=keys
+    )
+    assert report.epochs == 5
+    assert all(epoch > 0 for epoch in report.best_epoch_per_member), report.best_epoch_per_member
+
+
 def test_fit_refuses_mismatched_shapes_values_beyond_float32_and_bad_rates() -> None:
     obs, act, next_obs = _transitions(200)
     ens = ProbabilisticEnsemble(3, 2, ensemble_size=2, hidden_sizes=(16,), learn_reward=True)
