@@ -551,7 +551,7 @@ class ProbabilisticEnsemble(nn.Module):
             rows whose key is below ``holdout_ratio`` are held out (the ``max_holdout`` smallest keys of them), the
             others trained on. ``None``: a fresh random split of this fit. A refit's fresh split scored the previous
             weights (a candidate: a member keeps them when no epoch improves) on rows most of which they had trained
-            on, so members kept their previous weights refit after refit and the model stopped taking in new data.
+            on (~90%), flattering them against every trained epoch.
             ``PSMPC`` passes the keys of its buffer's slots (:class:`~sb3_psmpc.buffers.Transitions`)
         """
         check_fit_options(loss_type, selection, holdout_ratio, patience)
@@ -664,8 +664,8 @@ class ProbabilisticEnsemble(nn.Module):
 
         best_scores = holdout_scores()
         # Patience counts 1% improvements (PETS, mbrl-lib) on its own reference; the kept epoch is each member's
-        # lowest score. When the kept epoch needed the 1% too, a converged model's refits, whose new data move the
-        # holdout by less, kept every member's previous weights refit after refit (Pusher-v5: all 5 in most refits).
+        # lowest score. When the kept epoch needed the 1% too, a refit whose epochs bettered the holdout by less
+        # (a model near convergence, given a little new data) kept previous weights that scored worse.
         patience_scores = best_scores.clone()
         best_state = copy.deepcopy(self.state_dict())
         best_epoch = [0] * self.ensemble_size
