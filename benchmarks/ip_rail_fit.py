@@ -132,7 +132,8 @@ def main(argv: list[str] | None = None) -> None:
         deltas = true_deltas(obs, actions)
         error = relative_rmse(model.policy.ensemble, obs, actions, deltas)
         print(f"  trained model:              relative RMSE {error.round(4)}")
-        for name, subset in (("every transition", data), ("rail dropped", Transitions(*(f[keep] for f in data)))):
+        rail_dropped = Transitions(*(f if f is None else f[keep] for f in data))  # type: ignore[arg-type]
+        for name, subset in (("every transition", data), ("rail dropped", rail_dropped)):
             ensemble, epochs = fresh_fit(model, subset, args.epochs)
             error = relative_rmse(ensemble, obs, actions, deltas)
             print(f"  fresh fit, {name:16s} relative RMSE {error.round(4)} ({epochs} epochs)")
