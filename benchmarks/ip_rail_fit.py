@@ -132,8 +132,7 @@ def main(argv: list[str] | None = None) -> None:
         deltas = true_deltas(obs, actions)
         error = relative_rmse(model.policy.ensemble, obs, actions, deltas)
         print(f"  trained model:              relative RMSE {error.round(4)}")
-        rail_dropped = Transitions(*(f if f is None else f[keep] for f in data))  # type: ignore[arg-type]
-        for name, subset in (("every transition", data), ("rail dropped", rail_dropped)):
+        for name, subset in (("every transition", data), ("rail dropped", data.select(keep))):
             ensemble, epochs = fresh_fit(model, subset, args.epochs)
             error = relative_rmse(ensemble, obs, actions, deltas)
             print(f"  fresh fit, {name:16s} relative RMSE {error.round(4)} ({epochs} epochs)")

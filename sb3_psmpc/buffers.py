@@ -32,6 +32,10 @@ class Transitions(NamedTuple):
     terminated: np.ndarray
     holdout_keys: np.ndarray | None = None
 
+    def select(self, keep: np.ndarray) -> Transitions:
+        """The transitions where ``keep`` (a boolean or index array over them) says."""
+        return Transitions(*(None if field is None else field[keep] for field in self))  # type: ignore[arg-type]
+
 
 #: Weyl-sequence step (the golden ratio's fractional part): slot k's key frac((k + 1) * step) spreads any run of
 #: consecutive slots evenly over [0, 1), so about the holdout ratio of every episode is held out, with no RNG drawn.

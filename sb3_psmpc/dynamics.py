@@ -599,10 +599,11 @@ class ProbabilisticEnsemble(nn.Module):
                     f"{name} hold values beyond the model's float32 range (|x| up to {_FLOAT32_HALF_MAX:.1e}, half of "
                     "float32's maximum): refusing to fit on them"
                 )
-        if holdout_keys is not None:
-            keys = np.asarray(holdout_keys, dtype=np.float64)
+        keys = None if holdout_keys is None else np.asarray(holdout_keys, dtype=np.float64)
+        if keys is not None:
             if keys.shape not in ((n,), (n, 1)) or not bool(((keys >= 0.0) & (keys < 1.0)).all()):
                 raise ValueError(f"holdout_keys must be {n} numbers in [0, 1), one per transition, got shape {keys.shape}")
+            keys = keys.reshape(-1)
         previous = [self.input_mean.clone(), self.input_std.clone(), self.target_mean.clone(), self.target_std.clone()]
         self.fit_normalizer(obs, actions)
         if standardize_targets:
@@ -613,12 +614,11 @@ class ProbabilisticEnsemble(nn.Module):
         if self.fitted:
             self._keep_mean_function(*previous)
 
-        if holdout_keys is None:
+        if keys is None:
             permutation = rng.permutation(n)
             n_holdout = min(int(n * holdout_ratio), max_holdout) if n >= 10 else 0
             holdout_idx, train_idx = permutation[:n_holdout], permutation[n_holdout:]
         else:
-            keys = np.asarray(holdout_keys, dtype=np.float64).reshape(-1)
             held = np.flatnonzero(keys < holdout_ratio) if n >= 10 else np.zeros(0, dtype=np.int64)
             # The smallest keys: as the buffer grows the cut only falls, so no row trained on joins a later holdout.
             held = held[np.argsort(keys[held], kind="stable")[:max_holdout]]

@@ -1083,10 +1083,7 @@ class PSMPC(BaseAlgorithm):
             raise ValueError(
                 f"fit_filter kept {int(keep.sum())} of {n} transitions: a fit needs at least {MIN_FIT_TRANSITIONS}"
             )
-        keys = None if data.holdout_keys is None else data.holdout_keys[keep]
-        return Transitions(
-            data.obs[keep], data.actions[keep], data.next_obs[keep], data.rewards[keep], data.terminated[keep], keys
-        )
+        return data.select(keep)
 
     def _check_known_reward(self, data: Transitions) -> None:
         """Warn when the reward looked up by env id does not give the rewards the env returned.
