@@ -261,6 +261,13 @@ def test_point_mass_reward_and_options(point_mass: gym.Env) -> None:
     # Random targets lie in the configured square and differ between seeds.
     targets = np.array([point_mass.reset(seed=s)[0][4:] for s in range(5)])
     assert np.all(np.abs(targets) <= 1.0) and len(np.unique(targets[:, 0])) == 5
+    # A misspelt key gave a random target instead of the asked one; a NaN target reached the observations.
+    with pytest.raises(ValueError, match="Unknown reset option.*'goal'"):
+        point_mass.reset(seed=0, options={"goal": (0.3, -0.4)})
+    with pytest.raises(ValueError, match="'target' must be 2 finite numbers"):
+        point_mass.reset(seed=0, options={"target": (float("nan"), 0.0)})
+    with pytest.raises(ValueError, match="'position' must be 2 finite numbers"):
+        point_mass.reset(seed=0, options={"position": (0.1, 0.2, 0.3)})
 
 
 def test_the_arm_reward_has_gradients_after_a_plan_evaluated_it_in_inference_mode() -> None:

@@ -37,7 +37,8 @@ class PointMassEnv(MujocoEnv, utils.EzPickle):
     * Action (2): forces in ``[-1, 1]`` (clipped), scaled by the motor gear.
     * Reward: ``-(||p' - target||^2 + ctrl_cost_weight * ||u||^2)`` with ``p'`` the position after the step.
     * ``reset(options={"target": (x, y), "position": (x, y)})`` fixes the target / start position, otherwise
-      the target is uniform in ``[-target_range, target_range]^2`` and the start is near the origin.
+      the target is uniform in ``[-target_range, target_range]^2`` and the start is near the origin. Any other
+      key, or a value that is not 2 finite numbers, raises ``ValueError``.
     * Never terminates; registration adds a 200-step time limit.
 
     :param ctrl_cost_weight: weight of the squared-force penalty.
@@ -125,8 +126,17 @@ class PointMassEnv(MujocoEnv, utils.EzPickle):
         return np.concatenate([self.data.qpos, self.data.qvel, self._target]).astype(np.float64)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[NDArray[np.float64], dict]:
-        # MujocoEnv.reset does not hand options to reset_model, so stash them for it.
-        self._reset_options = dict(options or {})
+        # MujocoEnv.reset does not hand options to reset_model, so stash them for it, checked: a misspelt key was
+        # ignored (a random target instead of the asked one) and a NaN target reached the observations.
+        options = dict(options or {})
+        unknown = sorted(set(options) - {"target", "position"})
+        if unknown:
+            raise ValueError(f"Unknown reset option(s) {unknown}: PointMass takes 'target' and 'position', each (x, y)")
+        for key, value in options.items():
+            point = np.asarray(value, dtype=np.float64)
+            if point.size != 2 or not np.isfinite(point).all():
+                raise ValueError(f"reset option {key!r} must be 2 finite numbers (x, y), got {value!r}")
+        self._reset_options = options
         return super().reset(seed=seed, options=options)
 
     def step(self, action: NDArray[np.float32]) -> tuple[NDArray[np.float64], np.float64, bool, bool, dict[str, np.float64]]:
