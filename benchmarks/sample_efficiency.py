@@ -126,8 +126,14 @@ def main(argv: list[str] | None = None) -> None:
     lines = [summarize(rows), "", "| env | PSMPC target | PSMPC seeds meeting it |", "| --- | --- | --- |"]
     for env_id, (budget, target) in TARGETS.items():
         # At the target's budget: a sweep run with a larger --budget has its last rows later, where no target is set.
-        finals = {r.seed: r.eval_mean for r in rows if r.env_id == env_id and r.algo == "psmpc" and r.timesteps == budget}
-        if not finals or target is None:
+        ran = [r for r in rows if r.env_id == env_id and r.algo == "psmpc"]
+        finals = {r.seed: r.eval_mean for r in ran if r.timesteps == budget}
+        if not ran or target is None:
+            continue
+        if not finals:  # said, not left out: a missing line read as if the env had not been run
+            evaluated = sorted({r.timesteps for r in ran})
+            verdict = f"not evaluated at its budget of {budget} steps (evaluated at {evaluated})"
+            lines.append(f"| {env_id} | >= {target} | {verdict} |")
             continue
         met = sum(v >= target for v in finals.values())
         lines.append(f"| {env_id} | >= {target} | {met}/{len(finals)} |")

@@ -538,3 +538,21 @@ def test_overrides_tag_names_equal_overrides_alike_and_others_apart() -> None:
     from sb3_psmpc.compare import overrides_tag
 
     assert overrides_tag({"a": 1, "b": [2]}) == overrides_tag({"b": [2], "a": 1}) != overrides_tag({"a": 2, "b": [2]})
+
+
+def test_the_summary_says_when_no_evaluation_was_at_the_targets_budget(tmp_path, monkeypatch) -> None:
+    # A sweep with another --budget left the env's target line out: the summary read as if PSMPC had not been run.
+    import sb3_psmpc.compare as compare
+
+    sample_efficiency = _sample_efficiency(monkeypatch)
+
+    def fake_run(spec: RunSpec) -> list:
+        return [compare.EvalRow(spec.algo, spec.env_id, spec.seed, spec.budget, 1.0, -150.0, 1.0)]
+
+    monkeypatch.setattr(compare, "run_one", fake_run)
+    argv = ["--algos", "psmpc", "--envs", "Pendulum-v1", "--seeds", "0", "--workers", "1", "--out", str(tmp_path)]
+    sample_efficiency.main([*argv, "--budget", "500"])
+    summary = (tmp_path / "summary.md").read_text()
+    assert "| Pendulum-v1 | >= -200.0 | not evaluated at its budget of 2000 steps (evaluated at [500]) |" in summary
+    sample_efficiency.main([*argv[:-1], str(tmp_path / "at_budget")])
+    assert "| Pendulum-v1 | >= -200.0 | 1/1 |" in (tmp_path / "at_budget" / "summary.md").read_text()
