@@ -548,10 +548,11 @@ class ProbabilisticEnsemble(nn.Module):
         :param standardize_targets: train on per-dim standardised targets (folded back exactly for planning);
             ``False`` trains on raw deltas (mean 0 / std 1 in the target normaliser)
         :param holdout_keys: ``(N,)`` numbers in [0, 1), one per transition, that fix its split across refits: the
-            rows whose key is below ``holdout_ratio`` are held out (the ``max_holdout`` smallest keys of them), the
-            others trained on. ``None``: a fresh random split of this fit. A refit's fresh split scored the previous
-            weights (a candidate: a member keeps them when no epoch improves) on rows most of which they had trained
-            on (~90%), flattering them against every trained epoch.
+            rows whose key is below ``holdout_ratio`` are held out (the ``max_holdout`` smallest keys of them, and
+            never every row), at any ``N``, the others trained on. ``None``: a fresh random split of this fit (none
+            under 10 rows). A refit's fresh split scored the previous weights (a candidate: a member keeps them when
+            no epoch improves) on rows most of which they had trained on (~90%), flattering them against every
+            trained epoch.
             ``PSMPC`` passes the keys of its buffer's slots (:class:`~sb3_psmpc.buffers.Transitions`)
         """
         check_fit_options(loss_type, selection, holdout_ratio, patience)
@@ -619,9 +620,11 @@ class ProbabilisticEnsemble(nn.Module):
             n_holdout = min(int(n * holdout_ratio), max_holdout) if n >= 10 else 0
             holdout_idx, train_idx = permutation[:n_holdout], permutation[n_holdout:]
         else:
-            held = np.flatnonzero(keys < holdout_ratio) if n >= 10 else np.zeros(0, dtype=np.int64)
-            # The smallest keys: as the buffer grows the cut only falls, so no row trained on joins a later holdout.
-            held = held[np.argsort(keys[held], kind="stable")[:max_holdout]]
+            # At any n, not from 10 rows as the random split: rows a small first fit trained on held out later
+            # flattered its weights. The smallest keys: as the buffer grows the cut only falls, so no row trained
+            # on joins a later holdout. At least one row is trained on (a ratio near 1 left none, and crashed).
+            held = np.flatnonzero(keys < holdout_ratio)
+            held = held[np.argsort(keys[held], kind="stable")[: min(max_holdout, n - 1)]]
             is_held = np.zeros(n, dtype=bool)
             is_held[held] = True
             holdout_idx, train_idx = np.flatnonzero(is_held), rng.permutation(np.flatnonzero(~is_held))

@@ -315,6 +315,13 @@ def test_holdout_keys_fix_the_split_and_rng_alone_fixes_the_fit() -> None:
     ens = ProbabilisticEnsemble(3, 2, ensemble_size=2, hidden_sizes=(16,))
     report = ens.fit(obs, act, corrupt, epochs=3, max_holdout=10, holdout_keys=keys)
     assert report.n_holdout == 10 and report.holdout_mse > 5e3  # the cap keeps some of those rows, never others
+    # The key rule holds at any n (a first fit under 10 rows trained on rows a later holdout scored), and leaves a
+    # row to train on: a ratio near 1 held every row out, and the fit crashed.
+    few = np.array([0.05, 0.5, 0.7, 0.2, 0.9])
+    report = ens.fit(obs[:5], act[:5], next_obs[:5], epochs=1, holdout_keys=few)
+    assert (report.n_holdout, report.n_train) == (1, 4)
+    report = ens.fit(obs[:5], act[:5], next_obs[:5], epochs=1, holdout_ratio=0.95, holdout_keys=few)
+    assert (report.n_holdout, report.n_train) == (4, 1)
     for bad in (keys[:-1], np.where(keys < 0.5, keys, 1.0)):
         with pytest.raises(ValueError, match="holdout_keys must be 400 numbers in"):
             ens.fit(obs, act, next_obs, epochs=1, holdout_keys=bad)
