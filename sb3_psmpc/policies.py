@@ -132,6 +132,15 @@ def _observation_seed(obs: np.ndarray) -> int:
     return int.from_bytes(digest, "little")
 
 
+def _in_action_space(action: np.ndarray, action_space: spaces.Space) -> np.ndarray:
+    """``action`` in the Box's dtype, clipped to its bounds in that dtype, as SB3's ``predict`` returns actions.
+
+    The networks and the planner work (and clip) in float32: cast alone, a saturated action of a float64 Box with
+    high 0.3 came back as 0.30000001, outside the space."""
+    assert isinstance(action_space, spaces.Box)
+    return np.clip(action.astype(action_space.dtype, copy=False), action_space.low, action_space.high)
+
+
 class MPCPolicy(BasePolicy):
     """Model-predictive control with a probabilistic ensemble, as an SB3 policy.
 
@@ -623,7 +632,7 @@ class MPCPolicy(BasePolicy):
         if not vectorized:
             action = action[0]
         # The space's dtype, as SB3's predict gives (SAC: float64 for a float64 Box); the planner works in float32.
-        return action.astype(self.action_space.dtype, copy=False), next_state
+        return _in_action_space(action, self.action_space), next_state
 
 
 class ActorPolicy(BasePolicy):
@@ -829,7 +838,7 @@ class ActorPolicy(BasePolicy):
             and obs_shape is not None
             and (observation.shape == obs_shape or observation.shape[1:] == obs_shape)
         ):
-            return self._numpy_action(observation).astype(self.action_space.dtype, copy=False), state
+            return _in_action_space(self._numpy_action(observation), self.action_space), state
         return super().predict(observation, state, episode_start, deterministic)
 
     def _apply(self, fn, recurse=True):  # type: ignore[no-untyped-def]

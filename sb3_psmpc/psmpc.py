@@ -330,6 +330,8 @@ class PSMPC(BaseAlgorithm):
             # on model.policy, model.policy.save): keep the two one setting.
             if value not in EXPLORATIONS:
                 raise ValueError(f"exploration must be one of {EXPLORATIONS}, got {value!r}")
+            if value != "none" and isinstance(self, MPC):  # MPC.load then refused the file it saved
+                raise ValueError("MPC plans without posterior sampling; use PSMPC for exploration='thompson'")
             self.policy.exploration = value
         super().__setattr__(name, value)
 

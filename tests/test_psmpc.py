@@ -547,6 +547,9 @@ def test_stochastic_predict_explores_as_the_model_does(tiny_kwargs) -> None:
     mpc.learn(60)
     _, state = mpc.predict(obs, episode_start=np.array([True]), deterministic=False)
     assert state is not None and state[1].tolist() == [-1]
+    with pytest.raises(ValueError, match="MPC plans without posterior sampling"):  # MPC.load then refused its file
+        mpc.exploration = "thompson"
+    assert mpc.exploration == mpc.policy.exploration == "none"
 
 
 def test_actions_come_back_in_the_action_spaces_dtype_as_sacs_do(tiny_kwargs) -> None:
@@ -560,6 +563,29 @@ def test_actions_come_back_in_the_action_spaces_dtype_as_sacs_do(tiny_kwargs) ->
         assert action.dtype == np.float64 and action.shape == (1,)  # was float32
         actions, _ = model.predict(obs[None].repeat(2, axis=0), deterministic=deterministic)
         assert actions.dtype == np.float64 and actions.shape == (2, 1)
+
+
+def test_saturated_actions_stay_inside_a_float64_box(tiny_kwargs) -> None:
+    """Planner and actor clip in float32: cast to a float64 Box with high 0.3, a saturated action was 0.30000001,
+    outside the space (SAC clips in the space's own dtype)."""
+    env = PointEnv()
+    env.action_space = spaces.Box(-0.3, 0.3, (1,), np.float64)
+
+    def push_high(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+        return action[..., 0]  # the best plan sits on the upper bound
+
+    kwargs = {**tiny_kwargs, "population_size": 64, "num_elites": 2, "cem_iterations": 10}  # enough to reach the bound
+    model = PSMPC("MlpPolicy", env, seed=0, reward_fn=push_high, distill=True, **kwargs)
+    model.learn(60)
+    assert model.policy.actor is not None
+    planned = []
+    for obs in np.random.default_rng(0).uniform(-5.0, 5.0, (10, 2)).astype(np.float32):
+        action, _ = model.predict(obs, deterministic=True)
+        assert action.dtype == np.float64 and env.action_space.contains(action), action
+        planned.append(float(action[0]))
+        far, _ = model.policy.actor.predict(obs * 50.0, deterministic=True)  # a saturated tanh
+        assert far.dtype == np.float64 and env.action_space.contains(far), far
+    assert 0.3 in planned, planned  # some did saturate: the case that left the space
 
 
 def test_a_state_of_another_number_of_parts_is_refused_by_name(tiny_kwargs) -> None:
