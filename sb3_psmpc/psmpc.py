@@ -60,6 +60,9 @@ from sb3_psmpc.rewards import (
 __all__ = ["PSMPC", "MPC"]
 
 SelfPSMPC = TypeVar("SelfPSMPC", bound="PSMPC")
+#: Steps per env without an episode's end (nor a refit) after which learn warns: refits count finished episodes.
+#: Ten of the longest episodes in gymnasium's MuJoCo and classic-control suites (1,000 steps).
+NO_EPISODE_END_WARNING_STEPS = 10_000
 #: Settings that count something, and their least value (checked by the constructor and by load).
 _COUNT_SETTINGS = {
     "ensemble_size": 1,
@@ -185,7 +188,8 @@ class PSMPC(BaseAlgorithm):
         in finished episodes summed over all envs: an iteration is one MPC episode, plus ``actor_episodes_per_iter``
         actor episodes when ``distill=True``, so a refit comes every ``train_freq * n_envs * (1 + ...)`` episodes
         (with episodes of unequal lengths in different envs, that refit may come inside one env's iteration:
-        between its MPC episode and its actor episodes)
+        between its MPC episode and its actor episodes). Episodes must end: an env without a time limit is fitted
+        once (``learn`` warns after 10,000 steps per env without an episode's end)
     :param model_epochs: maximum epochs of one refit (early stopping on the holdout set may stop sooner)
     :param batch_size: minibatch size of model training
     :param learning_rate: Adam learning rate of the model, or a schedule of the remaining progress (read at each refit)
@@ -789,11 +793,13 @@ class PSMPC(BaseAlgorithm):
             )
             self._episodes_since_fit = 0
         callback.on_rollout_start()
+        steps_without_an_end = 0  # env steps since an episode ended or the model was fitted
         while self.num_timesteps < total_timesteps:
             random_phase = self.num_timesteps < self.learning_starts or not self._can_fit()
             if not random_phase and self._refit_due():
                 callback.on_rollout_end()
                 self._fit_iteration()
+                steps_without_an_end = 0
                 # Its own row at its own step: dumped with the next episode's, a refit's losses were written an
                 # episode late, and a learn that ended mid-episode never wrote its last ones.
                 self._dump_due = self._dump_due or log_interval is not None
@@ -807,6 +813,16 @@ class PSMPC(BaseAlgorithm):
                 actions = self._collect_actions()  # lines 4-6 (planner, member j) and 9-10 (actor samples)
             if not self._step_env(actions, callback, log_interval):  # lines 7 and 11: act, augment D'
                 break
+            steps_without_an_end = 0 if np.any(self._last_episode_starts) else steps_without_an_end + self.env.num_envs
+            if steps_without_an_end == NO_EPISODE_END_WARNING_STEPS * self.env.num_envs:
+                # Refits come every train_freq episodes (Algorithm 2), not every so many steps as SAC's updates: an
+                # env without a time limit planned on its first model forever, without a word.
+                warnings.warn(
+                    f"No episode has ended in the {steps_without_an_end} env steps since the last refit (or episode "
+                    f"end): PSMPC refits the model every train_freq={self.train_freq} finished episodes, so it is not "
+                    "refitting. Give the env a time limit (gym.make(id, max_episode_steps=...) or a TimeLimit wrapper)",
+                    stacklevel=2,
+                )
         callback.on_rollout_end()
         if self.num_timesteps >= max(total_timesteps, self.learning_starts) and self._can_fit() and self._refit_due():
             # The budget ended with an iteration: fit on its data now, not at the next learn(), so the model
@@ -1621,9 +1637,12 @@ class PSMPC(BaseAlgorithm):
         # archive's end record and opens it, which starts past the file's start (a real policy file starts at it).
         starts_at_the_start = bool(members) and min(member.header_offset for member in members) == (rewind or 0)
         if starts_at_the_start and "data" not in names and any(name.endswith("/data.pkl") for name in names):
+            # Which policy would need its pickle read: both are named (only the actor was, and model.policy.save's
+            # file then failed in ActorPolicy.load too).
             raise ValueError(
-                f"{path!r} holds a single policy saved by torch (an exported actor: ActorPolicy.save or "
-                f"export_actor), not a {cls.__name__} model: load it with sb3_psmpc.ActorPolicy.load"
+                f"{path!r} holds a single policy saved by torch, not a {cls.__name__} model: load a file of "
+                "model.policy.save with sb3_psmpc.MPCPolicy.load, an exported actor (export_actor, ActorPolicy.save) "
+                "with sb3_psmpc.ActorPolicy.load"
             )
 
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:

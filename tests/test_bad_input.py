@@ -260,8 +260,10 @@ def test_a_model_file_and_an_actor_file_are_told_apart(tiny_kwargs, tmp_path) ->
     model = PSMPC("MlpPolicy", "Pendulum-v1", seed=0, distill=True, **tiny_kwargs)
     model.save(tmp_path / "model.zip")
     model.export_actor(tmp_path / "actor.zip")
-    with pytest.raises(ValueError, match=r"single policy saved by torch.*ActorPolicy.load"):
-        PSMPC.load(tmp_path / "actor.zip")
+    model.policy.save(str(tmp_path / "policy.zip"))
+    for policy_file in ("actor.zip", "policy.zip"):  # model.policy.save's file was sent to ActorPolicy.load too
+        with pytest.raises(ValueError, match=r"single policy saved by torch.*MPCPolicy.load.*ActorPolicy.load"):
+            PSMPC.load(tmp_path / policy_file)
     with pytest.raises(ValueError, match=r"is a model file \(PSMPC.save\), not an ActorPolicy.*model.actor"):
         ActorPolicy.load(str(tmp_path / "model.zip"))
     (tmp_path / "half.zip").write_bytes((tmp_path / "actor.zip").read_bytes()[:300])

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import warnings
 from typing import Any
 
 import gymnasium as gym
@@ -1229,3 +1230,20 @@ def test_giving_the_known_reward_as_reward_fn_leaves_the_random_phase_of_the_see
         model.learn(30)
         runs.append(model.replay_buffer.all_transitions().actions)
     assert len(runs[0]) == 30 and np.array_equal(runs[0], runs[1])
+
+
+def test_an_env_whose_episodes_never_end_is_warned_about(tiny_kwargs, monkeypatch) -> None:
+    """Refits count finished episodes: an env without a time limit was fitted once, on the random phase, and then
+    planned on that model for good without a word (SAC's updates count steps)."""
+    import sb3_psmpc.psmpc as psmpc_module
+
+    monkeypatch.setattr(psmpc_module, "NO_EPISODE_END_WARNING_STEPS", 30)
+    model = PSMPC("MlpPolicy", PointEnv(max_steps=10**9), seed=0, reward_fn=point_reward, **tiny_kwargs)
+    with pytest.warns(UserWarning, match=r"No episode has ended in the 30 env steps .* train_freq=1 .* time limit"):
+        model.learn(100)
+    assert model._n_updates == 1  # the one fit, after the random phase
+    ending = PSMPC("MlpPolicy", PointEnv(max_steps=25), seed=0, reward_fn=point_reward, **tiny_kwargs)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", message="No episode has ended")
+        ending.learn(100)
+    assert ending._n_updates > 1
