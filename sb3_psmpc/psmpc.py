@@ -16,6 +16,7 @@ import sys
 import time
 import warnings
 import zipfile
+from collections import deque
 from typing import Any, ClassVar, TypeVar, cast
 
 import gymnasium as gym
@@ -395,6 +396,8 @@ class PSMPC(BaseAlgorithm):
     ) -> None:
         self._goal_layout: dict[str, slice] | None = None
         self._goal_reward_fn: GoalEnvReward | None = None
+        # Returns of the "mpc" and "actor" episodes of distill=True (__init__ runs in load too: older files lack it).
+        self._returns_by_kind: dict[str, deque[float]] = {}
         env_id = _env_id(env)
         # Made with another weight or healthy range than the id's (gym.make("Hopper-v5", ctrl_cost_weight=0.1)): the
         # reward known by id is another one, so it is not planned with. Saved: a loaded model keeps its choice.
@@ -1001,6 +1004,8 @@ class PSMPC(BaseAlgorithm):
         if self._vec_normalize_env is not None:
             self._last_original_obs = new_obs_raw
         self._last_episode_starts = dones
+        if self.distill:
+            self._record_episode_kinds(np.asarray(dones, dtype=bool), infos)
         self._end_episodes(np.asarray(dones, dtype=bool))
         n_done = int(np.sum(dones))
         if n_done:
@@ -1012,6 +1017,16 @@ class PSMPC(BaseAlgorithm):
         # the step's transition and the episode it may end, so the resumed run refits (or switches to the actor)
         # where the live one does. When it stops learn, nothing of the step is lost either.
         return callback.on_step()
+
+    def _record_episode_kinds(self, ended: np.ndarray, infos: list[dict[str, Any]]) -> None:
+        """Keep the returns of the MPC and the actor episodes apart (before ``_end_episodes`` moves the schedule on):
+        with ``distill=True`` SB3's ``rollout/ep_rew_mean`` averages both kinds (and the random phase's)."""
+        returns = self._returns_by_kind
+        for i in np.flatnonzero(ended):
+            episode = infos[i].get("episode")  # from SB3's Monitor, as ep_info_buffer's
+            kind = "actor" if self._actor_episodes_left[i] > 0 else "mpc" if self._planned_in_episode[i] else None
+            if episode is not None and kind is not None:
+                returns.setdefault(kind, deque(maxlen=self._stats_window_size)).append(float(episode["r"]))
 
     def _fit_schedule_to(self, n_envs: int) -> None:
         """Per-env schedule state of Algorithm 2 for ``n_envs`` envs: kept where it is for as many (restored by load,
@@ -1371,6 +1386,8 @@ class PSMPC(BaseAlgorithm):
             self.logger.record("rollout/ep_len_mean", safe_mean([info["l"] for info in self.ep_info_buffer]))
         if self.ep_success_buffer:
             self.logger.record("rollout/success_rate", safe_mean(self.ep_success_buffer))
+        for kind, returns in self._returns_by_kind.items():
+            self.logger.record(f"rollout/{kind}_ep_rew_mean", safe_mean(list(returns)))  # distill=True: by who acted
         if self.policy.plan_calls:
             self.logger.record("time/plan_time_per_action", self.policy.plan_seconds / self.policy.plan_calls)
         self.logger.record("time/fps", fps)

@@ -1045,3 +1045,48 @@ def test_final_fresh_actor_without_labels_warns_and_keeps_the_loaded_actor(disti
     assert loaded.num_timesteps == distilled.num_timesteps + 100
     for key, value in actor.state_dict().items():
         assert th.equal(value, before[key]), key
+
+
+def test_the_mpc_and_the_actor_episodes_returns_are_logged_apart(tiny_kwargs) -> None:
+    """With distill=True SB3's rollout/ep_rew_mean averages the random, MPC and actor episodes together: read as
+    the planner's training return, it was not."""
+    from conftest import PointEnv, point_reward
+    from stable_baselines3.common.logger import KVWriter, Logger
+
+    class Capture(KVWriter):
+        def __init__(self) -> None:
+            self.dumps: list[dict] = []
+
+        def write(self, key_values, key_excluded, step=0) -> None:  # type: ignore[no-untyped-def]
+            self.dumps.append(dict(key_values))
+
+    class Returns(gym.Wrapper):
+        def __init__(self, env: gym.Env) -> None:
+            super().__init__(env)
+            self.returns: list[float] = []
+            self.running = 0.0
+
+        def step(self, action):  # type: ignore[no-untyped-def]
+            obs, reward, terminated, truncated, info = self.env.step(action)
+            self.running += float(reward)
+            if terminated or truncated:
+                self.returns.append(self.running)
+                self.running = 0.0
+            return obs, reward, terminated, truncated, info
+
+    env = Returns(PointEnv(max_steps=20))
+    kwargs = {**tiny_kwargs, "learning_starts": 20}
+    model = PSMPC("MlpPolicy", env, seed=0, reward_fn=point_reward, distill=True, actor_epochs=1, **kwargs)
+    capture = Capture()
+    model.set_logger(Logger(folder=None, output_formats=[capture]))
+    model.learn(140)  # episodes: random, then MPC and actor in turn
+    assert len(env.returns) == 7
+    last = capture.dumps[-1]
+    assert last["rollout/mpc_ep_rew_mean"] == pytest.approx(np.mean(env.returns[1::2]), rel=1e-5)
+    assert last["rollout/actor_ep_rew_mean"] == pytest.approx(np.mean(env.returns[2::2]), rel=1e-5)
+    assert last["rollout/ep_rew_mean"] == pytest.approx(np.mean(env.returns), rel=1e-5)  # SB3's: all of them
+    plain = PSMPC("MlpPolicy", PointEnv(max_steps=20), seed=0, reward_fn=point_reward, **kwargs)
+    plain_capture = Capture()
+    plain.set_logger(Logger(folder=None, output_formats=[plain_capture]))
+    plain.learn(60)
+    assert not any(key.endswith(("mpc_ep_rew_mean", "actor_ep_rew_mean")) for d in plain_capture.dumps for key in d)
