@@ -398,6 +398,7 @@ class PSMPC(BaseAlgorithm):
         self._goal_reward_fn: GoalEnvReward | None = None
         # Returns of the "mpc" and "actor" episodes of distill=True (__init__ runs in load too: older files lack it).
         self._returns_by_kind: dict[str, deque[float]] = {}
+        self._rollout_plan_time: list[float] = [0.0, 0]  # seconds and actions planned by learn since the last log row
         env_id = _env_id(env)
         # Made with another weight or healthy range than the id's (gym.make("Hopper-v5", ctrl_cost_weight=0.1)): the
         # reward known by id is another one, so it is not planned with. Saved: a loaded model keeps its choice.
@@ -909,9 +910,12 @@ class PSMPC(BaseAlgorithm):
             assert self._plan_state is not None
             assert self._last_episode_starts is not None
             sub_state = tuple(part[planning] for part in self._plan_state)
+            seconds_before = self.policy.plan_seconds
             planned, new_state = self.policy.plan(
                 obs[planning], sub_state, self._last_episode_starts[planning], thompson=self.exploration == "thompson"
             )
+            self._rollout_plan_time[0] += self.policy.plan_seconds - seconds_before
+            self._rollout_plan_time[1] += int(planning.sum())
             for part, new_part in zip(self._plan_state, new_state):
                 part[planning] = new_part
             actions[planning] = planned
@@ -1388,8 +1392,12 @@ class PSMPC(BaseAlgorithm):
             self.logger.record("rollout/success_rate", safe_mean(self.ep_success_buffer))
         for kind, returns in self._returns_by_kind.items():
             self.logger.record(f"rollout/{kind}_ep_rew_mean", safe_mean(list(returns)))  # distill=True: by who acted
-        if self.policy.plan_calls:
-            self.logger.record("time/plan_time_per_action", self.policy.plan_seconds / self.policy.plan_calls)
+        seconds, actions = self._rollout_plan_time
+        if actions:
+            # learn's own planning since the last row: the policy's lifetime counters also held every EvalCallback
+            # plan (deterministic ones, row by row) and never showed a recent value.
+            self.logger.record("time/plan_time_per_action", seconds / actions)
+            self._rollout_plan_time = [0.0, 0]
         self.logger.record("time/fps", fps)
         self.logger.record("time/time_elapsed", int(time_elapsed), exclude="tensorboard")
         self.logger.record("time/total_timesteps", self.num_timesteps, exclude="tensorboard")

@@ -1247,3 +1247,29 @@ def test_an_env_whose_episodes_never_end_is_warned_about(tiny_kwargs, monkeypatc
         warnings.filterwarnings("error", message="No episode has ended")
         ending.learn(100)
     assert ending._n_updates > 1
+
+
+def test_plan_time_per_action_is_learns_own_planning_since_the_last_row(tiny_kwargs) -> None:
+    """It was the policy's lifetime average, EvalCallback's plans (deterministic, row by row) included."""
+    model = PSMPC(
+        "MlpPolicy", PointEnv(max_steps=20), seed=0, reward_fn=point_reward, **{**tiny_kwargs, "learning_starts": 20}
+    )
+    capture = CaptureLog()
+    model.set_logger(Logger(folder=None, output_formats=[capture]))
+    plan = model.policy.plan
+    planned_by_learn: list[int] = []
+
+    def timed_plan(obs, state, episode_start, deterministic=False, thompson=False):  # type: ignore[no-untyped-def]
+        result = plan(obs, state, episode_start, deterministic, thompson)
+        if deterministic:
+            model.policy.plan_seconds += 100.0  # an evaluation's plans: 100 s each, on the policy's own clock
+        else:
+            model.policy.plan_seconds += 0.25 * len(obs)  # learn's: 0.25 s more per action
+            planned_by_learn.append(len(obs))
+        return result
+
+    model.policy.plan = timed_plan  # type: ignore[method-assign]
+    model.learn(100, callback=EvalCallback(PointEnv(max_steps=20), eval_freq=30, n_eval_episodes=1, verbose=0))
+    logged = [values["time/plan_time_per_action"] for values in capture.dumps if "time/plan_time_per_action" in values]
+    assert planned_by_learn and logged
+    assert all(0.25 <= value < 1.0 for value in logged), logged  # 0.25 s plus the real planning, no evaluation's 100 s
