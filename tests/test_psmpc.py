@@ -1268,7 +1268,7 @@ def test_plan_time_per_action_is_learns_own_planning_since_the_last_row(tiny_kwa
             planned_by_learn.append(len(obs))
         return result
 
-    model.policy.plan = timed_plan  # type: ignore[method-assign]
+    setattr(model.policy, "plan", timed_plan)  # noqa: B010  (an instance attribute: the class keeps its own)
     model.learn(100, callback=EvalCallback(PointEnv(max_steps=20), eval_freq=30, n_eval_episodes=1, verbose=0))
     logged = [values["time/plan_time_per_action"] for values in capture.dumps if "time/plan_time_per_action" in values]
     assert planned_by_learn and logged
