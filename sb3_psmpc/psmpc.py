@@ -1141,7 +1141,7 @@ class PSMPC(BaseAlgorithm):
             if wrong:
                 warnings.warn(
                     f"The termination function PSMPC uses for {self.env_id!r} (looked up by env id) disagrees with the "
-                    f"env's own terminations on {wrong} of the first {len(predicted_done)} transitions: the env is "
+                    f"env's own terminations on {wrong} of the {len(predicted_done)} stored transitions: the env is "
                     "probably wrapped or made with other settings. Pass termination_fn= for it.",
                     stacklevel=2,
                 )
@@ -1160,7 +1160,7 @@ class PSMPC(BaseAlgorithm):
         if bad:
             warnings.warn(
                 f"The reward function PSMPC uses for {self.env_id!r} (looked up by env id) does not reproduce the rewards "
-                f"the env returned on the first {len(error)} transitions ({size}): the env is probably wrapped "
+                f"the env returned on the {len(error)} stored transitions ({size}): the env is probably wrapped "
                 "(reward, observation or action wrappers change what the planner must optimise). Pass reward_fn= "
                 "for the wrapped env, or learn_reward=True.",
                 stacklevel=2,
