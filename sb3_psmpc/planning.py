@@ -286,6 +286,8 @@ class TrajectoryEvaluator:
         # Rows the model computed (the first step's shared inputs once), as the planner benchmark's roofline counts them.
         self.model_evaluations += computed_rows
 
+        # A non-finite return (+inf included) comes from a trajectory the model blew up on: ranked the worst, not
+        # the best, so a diverging model cannot make the planner chase its overflow.
         returns = th.nan_to_num(returns, nan=-1e10, posinf=-1e10, neginf=-1e10)
         # A candidate's particles: (E, N, P) in fixed mode, (G, E, N, particles per group) otherwise.
         particle_dims: tuple[int, ...]
