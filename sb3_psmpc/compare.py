@@ -7,6 +7,9 @@ Every run is an independent job (algo, env, seed, budget) executed in a local pr
 all evaluations of a seed (each eval point, the planner and the actor, every algorithm) face the same start states;
 the budget itself is scored on the model ``learn`` returns. The wall-clock recorded beside each evaluation
 excludes the time spent evaluating, so curves against seconds show training cost only.
+
+A sweep into an ``--out`` that holds an earlier one's runs resumes it: their rows are kept and their finished runs
+not repeated, if both were made with the same settings (``settings.json``; other settings are refused).
 """
 
 from __future__ import annotations
@@ -431,7 +434,8 @@ def check_sweep_settings(
     settings = {
         "overrides": args.overrides,
         "n_eval_episodes": args.n_eval_episodes,
-        "eval_points": args.eval_points,
+        "eval_points": getattr(args, "eval_points", None),  # a benchmark's; the harness sets eval_freq instead
+        **({"eval_freq": args.eval_freq} if getattr(args, "eval_freq", None) is not None else {}),
         "budget": budgets_of(args.budget),
     }
     path = os.path.join(out, "settings.json")
@@ -590,15 +594,25 @@ def main(argv: Sequence[str] | None = None) -> None:
 
     from sb3_psmpc import load_hyperparams
 
+    def default_budget(env_id: str) -> int:
+        try:
+            return int(load_hyperparams(env_id, with_meta=True)["n_timesteps"])
+        except KeyError:
+            return 10_000
+
+    # An earlier sweep's runs in --out are kept and its finished runs not repeated (a second sweep into the folder
+    # rewrote results.csv with its own runs alone, and deleted progress.csv): made with the same settings only.
+    previous = read_earlier_results(args.out)
+    check_sweep_settings(parser, args, previous, {env_id: default_budget(env_id) for env_id in args.envs})
+    finished = {(r.algo, r.env_id, r.seed) for r in previous if r.timesteps >= (args.budget or default_budget(r.env_id))}
     specs = []
     for env_id in args.envs:
-        try:
-            budget = args.budget or int(load_hyperparams(env_id, with_meta=True)["n_timesteps"])
-        except KeyError:
-            budget = args.budget or 10_000
+        budget = args.budget or default_budget(env_id)
         eval_freq = args.eval_freq or max(budget // 2, 1)
         for algo in args.algos:
             for seed in args.seeds:
+                if (algo, env_id, seed) in finished:
+                    continue
                 overrides = args.overrides if algo != "sac" else {}
                 specs.append(
                     RunSpec(
@@ -614,10 +628,10 @@ def main(argv: Sequence[str] | None = None) -> None:
                     )
                 )
     os.makedirs(args.out, exist_ok=True)
-    progress = os.path.join(args.out, "progress.csv")
-    if os.path.exists(progress):  # this sweep's evaluations only, as results.csv (rewritten) holds
-        os.remove(progress)
-    rows = run_many(specs, args.workers, csv_path=os.path.join(args.out, "results.csv"), ray_address=args.ray_address)
+    kept = [r for r in previous if (r.algo, r.env_id, r.seed) in finished]
+    new_path = os.path.join(args.out, "results_new.csv")  # rewritten as runs finish: a cut-short sweep's record
+    rows = run_many(specs, args.workers, csv_path=new_path, initial_rows=kept, ray_address=args.ray_address)
+    write_csv(rows, os.path.join(args.out, "results.csv"))
     table = summarize(rows)
     with open(os.path.join(args.out, "summary.md"), "w") as f:
         f.write(table + "\n")

@@ -60,10 +60,18 @@ def test_harness_writes_csv_summary_and_plot(tmp_path) -> None:
     assert os.path.getsize(out / "curves.png") > 1000
     progress = (out / "progress.csv").read_text().splitlines()
     assert len(progress) == 1 + len(rows)  # a header and each evaluation, as it was made
-    main(["--algos", "sac", "--envs", "Pendulum-v1", "--seeds", "0", "--budget", "30", "--n-eval-episodes", "1",
-          "--workers", "1", "--out", str(out)])  # fmt: skip
-    # A second sweep into the same folder: its own evaluations only, as in results.csv (rewritten).
-    assert len((out / "progress.csv").read_text().splitlines()) == 1 + len(read_csv(str(out / "results.csv")))
+    same = ["--budget", "60", "--eval-freq", "30", "--n-eval-episodes", "1", "--workers", "1", "--out", str(out)]
+    same += ["--overrides", json.dumps(TINY)]
+    main(["--algos", "sac", "--envs", "Pendulum-v1", "--seeds", "0", "1", *same])
+    # A second sweep into the same folder keeps the first one's runs (it rewrote results.csv with its own alone, and
+    # deleted progress.csv) and runs only what is new: SAC's seed 1.
+    resumed = read_csv(str(out / "results.csv"))
+    assert [r for r in resumed if r.seed == 0] == rows  # the first sweep's, as they were
+    assert {(r.algo, r.seed) for r in resumed if r.seed == 1} == {("sac", 1)}
+    assert len((out / "progress.csv").read_text().splitlines()) == 1 + len(resumed)
+    assert "| Pendulum-v1 | psmpc | 60 |" in (out / "summary.md").read_text()
+    with pytest.raises(SystemExit):  # other settings: its runs would be summarised with the folder's
+        main(["--algos", "sac", "--envs", "Pendulum-v1", "--seeds", "2", "--budget", "30", *same[2:]])
 
 
 @pytest.mark.parametrize(
