@@ -39,7 +39,17 @@ def export_onnx(actor: ActorPolicy, path: str) -> float:
     obs_dim = actor.observation_space.shape[0]
     example = th.zeros(1, obs_dim)
     batch = th.export.Dim("batch", min=1)
-    th.onnx.export(module, (example,), path, input_names=["obs"], output_names=["action"], dynamic_shapes={"obs": {0: batch}})
+    # One file: torch's default writes the weights to a second one (path + ".data"), without which a copy of the
+    # .onnx alone does not load.
+    th.onnx.export(
+        module,
+        (example,),
+        path,
+        input_names=["obs"],
+        output_names=["action"],
+        dynamic_shapes={"obs": {0: batch}},
+        external_data=False,
+    )
     onnx.checker.check_model(onnx.load(path))
     obs = np.random.default_rng(0).uniform(-1, 1, size=(64, obs_dim)).astype(np.float32)
     (onnx_action,) = ReferenceEvaluator(path).run(None, {"obs": obs})
@@ -57,15 +67,24 @@ def main() -> None:
     args = parser.parse_args()
     import json
 
+    if args.steps < 1:
+        parser.error(f"--steps must be >= 1, got {args.steps}")
+    overrides = json.loads(args.overrides)
+    if not isinstance(overrides, dict) or overrides.get("distill", True) is not True:
+        parser.error(f"--overrides must be a JSON object of PSMPC keyword arguments (distill stays on), got {args.overrides}")
     os.makedirs(args.out, exist_ok=True)
-    kwargs = {**load_hyperparams(args.env), **json.loads(args.overrides)}
-    model = PSMPC("MlpPolicy", args.env, seed=0, distill=True, **kwargs)
+    kwargs = {**load_hyperparams(args.env), **overrides, "distill": True}
+    model = PSMPC("MlpPolicy", args.env, seed=0, **kwargs)
     model.learn(args.steps)
+    if model._actor_fits == 0:  # an untrained actor exported and checked read as a success
+        parser.error(
+            f"the actor was not fitted in {args.steps} steps (it is first fitted after an MPC episode): pass more --steps"
+        )
     actor_path = os.path.join(args.out, "actor.pt")
     model.export_actor(actor_path)
     actor = ActorPolicy.load(actor_path, device="cpu")
     error = export_onnx(actor, os.path.join(args.out, "actor.onnx"))
-    print(f"exported {actor_path} and actor.onnx; max |onnx - torch| = {error:.2e}")
+    print(f"exported {actor_path} and actor.onnx (one file); max |onnx - torch| = {error:.2e}")
     assert error < 1e-5, "ONNX output differs from torch"
 
 

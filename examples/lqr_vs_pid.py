@@ -156,6 +156,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--horizon", type=int, default=200, help="control steps of the comparison (0.05 s each)")
     parser.add_argument("--target", type=float, nargs=2, default=(0.8, -0.5))
     args = parser.parse_args(argv)
+    for name, least in (("data_steps", 10), ("horizon", 1)):  # 0 failed deep in the fit, or plotted nothing
+        if getattr(args, name) < least:
+            parser.error(f"--{name.replace('_', '-')} must be >= {least}, got {getattr(args, name)}")
+    for name in ("state_noise", "force_noise"):  # a negative std acted as its magnitude
+        if not getattr(args, name) >= 0.0:
+            parser.error(f"--{name.replace('_', '-')} must be a std >= 0, got {getattr(args, name)}")
 
     rng = np.random.default_rng(args.seed)
     # The registered env truncates at 200 steps: a longer --horizon needs a longer episode to run at all.

@@ -583,9 +583,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--tiny", action="store_true", help="only the tiny config (smoke test)")
     r = sub.add_parser("refit", help="batched ensemble fit vs a loop of single-member fits")
-    r.add_argument("--transitions", type=int, default=10_000)
+    r.add_argument("--transitions", type=int, default=None, help="default: 10,000 (300 with --tiny)")
     r.add_argument("--epochs", type=int, default=None, help="default: HalfCheetah-v5 model_epochs")
-    r.add_argument("--tiny", action="store_true", help="small model and data (smoke test)")
+    r.add_argument("--tiny", action="store_true", help="small model and at most 300 transitions (smoke test)")
     for sp in (p, r):
         sp.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
         sp.add_argument("--json", default=None, help="write the results here")
@@ -610,6 +610,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     out: dict[str, Any] = {"meta": meta}
     if args.command == "planner":
         if args.tiny:
+            if args.configs is not None:  # it ran the tiny row alone, without a word
+                parser.error("--tiny runs the tiny config alone: pass --tiny or --configs, not both")
             configs = ["tiny"]
         elif args.configs is not None:
             configs = args.configs
@@ -636,9 +638,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         print()
         print(_fmt_planner(rows))
     else:
-        kwargs: dict[str, Any] = {"n_transitions": args.transitions, "epochs": args.epochs, "seed": args.seed}
+        if args.tiny and args.transitions is not None and args.transitions > 300:  # it was capped without a word
+            parser.error(f"--tiny fits at most 300 transitions, got --transitions {args.transitions}")
+        n_transitions = args.transitions if args.transitions is not None else 300 if args.tiny else 10_000
+        kwargs: dict[str, Any] = {"n_transitions": n_transitions, "epochs": args.epochs, "seed": args.seed}
         if args.tiny:
-            kwargs.update(n_transitions=min(args.transitions, 300), epochs=args.epochs or 2, hidden_sizes=(16, 16))
+            kwargs.update(epochs=args.epochs or 2, hidden_sizes=(16, 16))
         out["refit"] = bench_refit(**kwargs)
         print(_fmt_refit(out["refit"]))
     if args.json:

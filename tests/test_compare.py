@@ -98,6 +98,9 @@ def test_the_benchmark_refuses_bad_arguments_by_name(capsys) -> None:
         (["planner", "--tiny", "--n-envs", "0"], "--n-envs must be >= 1"),
         (["refit", "--tiny", "--threads", "0"], "--threads must be >= 1"),
         (["refit", "--tiny", "--transitions", "0"], "--transitions must be >= 2"),
+        # Both were set aside without a word: --configs by --tiny's single row, --transitions capped at 300.
+        (["planner", "--tiny", "--configs", "pets-halfcheetah"], "pass --tiny or --configs, not both"),
+        (["refit", "--tiny", "--transitions", "1000"], "--tiny fits at most 300 transitions"),
     ):
         with pytest.raises(SystemExit):
             benchmark_main(args)

@@ -310,7 +310,7 @@ def test_pid_anti_windup_and_no_derivative_kick() -> None:
 # -------------------------------------------------------------------------------------------- examples
 
 
-def test_lqr_vs_pid_example_runs(tmp_path: Path) -> None:
+def test_lqr_vs_pid_example_runs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     example = _load_example("lqr_vs_pid")
     out = tmp_path / "fig1.png"
     result = example.main(["--out", str(out), "--data-steps", "400", "--horizon", "80"])
@@ -323,6 +323,15 @@ def test_lqr_vs_pid_example_runs(tmp_path: Path) -> None:
     # A horizon past the registered env's 200-step limit is run in full, not cut at 200 steps.
     longer = example.main(["--out", str(out), "--data-steps", "400", "--horizon", "260"])
     assert [r["steps"] for r in longer["results"].values()] == [260, 260]
+    bad_flags = [
+        (["--data-steps", "0"], "--data-steps must be >= 10"),
+        (["--horizon", "0"], "--horizon must be >= 1"),
+        (["--state-noise", "-1"], "--state-noise must be a std >= 0"),
+    ]
+    for flags, message in bad_flags:
+        with pytest.raises(SystemExit):
+            example.main(["--out", str(out), *flags])
+        assert message in capsys.readouterr().err
 
 
 def test_bandit_example_runs(tmp_path: Path) -> None:

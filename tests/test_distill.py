@@ -474,6 +474,8 @@ def _onnx_example():
 
 def test_onnx_export_matches_torch(distilled, tmp_path) -> None:
     assert _onnx_example().export_onnx(distilled.actor, str(tmp_path / "actor.onnx")) < 1e-5
+    # One file: the weights went to actor.onnx.data, without which a copy of actor.onnx did not load.
+    assert sorted(path.name for path in tmp_path.iterdir()) == ["actor.onnx"]
 
 
 def test_onnx_export_of_an_actor_with_obs_features_carries_the_features(tmp_path) -> None:
