@@ -578,7 +578,13 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--eval-freq", type=int, default=None, help="env steps between evaluations (default: budget/2)")
     parser.add_argument("--n-eval-episodes", type=int, default=10)
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--overrides", type=json.loads, default={}, help="JSON kwargs for PSMPC/MPC, e.g. '{\"horizon\": 10}'")
+    parser.add_argument(
+        "--overrides",
+        type=json.loads,
+        default={},
+        help="JSON kwargs for PSMPC/MPC, e.g. '{\"horizon\": 10}'; each replaces the YAML's key whole, as RL Zoo's "
+        "--hyperparams do (a policy_kwargs given drops the YAML's policy_kwargs, frozen_obs_dims included)",
+    )
     parser.add_argument("--out", default="results/compare")
     parser.add_argument("--log-dir", default=None, help="TensorBoard logs and saved models go here")
     parser.add_argument("--ray-address", default=None, help='run the jobs on a Ray cluster ("local" starts one here)')
