@@ -63,6 +63,8 @@ class FitReport:
     n_holdout: int
     seconds: float
     best_epoch_per_member: list[int] = field(default_factory=list)
+    #: Members whose kept epoch scores better on the holdout than the weights they came in with.
+    members_improved: int = 0
 
 
 def moderate_change(ratio: th.Tensor, shift: th.Tensor) -> th.Tensor:
@@ -473,7 +475,7 @@ class ProbabilisticEnsemble(nn.Module):
 
         A refit fits the normalisers on its data first. Left as they were, the weights then computed another
         function: on a refit whose data differ from the last fit's (a model resumed without its buffer, a ring
-        buffer that dropped its oldest rows) the "previous weights" that early stopping may keep (best epoch 0)
+        buffer that dropped its oldest rows) the weights the refit's epochs start from
         were up to 230x worse than the previous model before a step was taken. Both normalisers are affine, so
         layer 0 and the head's mean columns are rewritten exactly: with ``z = (x - m) / s``,
         ``z_old = z_new (s_new / s_old) + (m_new - m_old) / s_old``. Only dims whose scale changed by less than 10x
@@ -544,15 +546,16 @@ class ProbabilisticEnsemble(nn.Module):
         :param patience: epochs without a >1% holdout improvement of any member before stopping
         :param loss_type: ``"nll"`` (Eq. 5) or ``"mse"`` (Eq. 2)
         :param selection: the per-member holdout score that picks the kept epoch and stops early: ``"mse"`` (PETS,
-            mbrl-lib) or ``"nll"`` (the Gaussian NLL: it also judges the predicted variance)
+            mbrl-lib) or ``"nll"`` (the Gaussian NLL: it also judges the predicted variance). Each member keeps its
+            best trained epoch, never the weights it came in with (``FitReport.members_improved`` counts the members
+            whose kept epoch scores better than those)
         :param standardize_targets: train on per-dim standardised targets (folded back exactly for planning);
             ``False`` trains on raw deltas (mean 0 / std 1 in the target normaliser)
         :param holdout_keys: ``(N,)`` numbers in [0, 1), one per transition, that fix its split across refits: the
             rows whose key is below ``holdout_ratio`` are held out (the ``max_holdout`` smallest keys of them, and
             never every row), at any ``N``, the others trained on. ``None``: a fresh random split of this fit (none
-            under 10 rows). A refit's fresh split scored the previous weights (a candidate: a member keeps them when
-            no epoch improves) on rows most of which they had trained on (~90%), flattering them against every
-            trained epoch.
+            under 10 rows). A refit's fresh split scored the previous weights (then a candidate of early stopping) on
+            rows most of which they had trained on (~90%), flattering them against every trained epoch.
             ``PSMPC`` passes the keys of its buffer's slots (:class:`~sb3_psmpc.buffers.Transitions`)
         """
         check_fit_options(loss_type, selection, holdout_ratio, patience)
@@ -665,11 +668,14 @@ class ProbabilisticEnsemble(nn.Module):
                 mean, logvar = self(eval_in)
                 return self._nll_terms(logvar, (mean - eval_out) ** 2).mean(dim=(1, 2))
 
-        best_scores = holdout_scores()
-        # Patience counts 1% improvements (PETS, mbrl-lib) on its own reference; the kept epoch is each member's
-        # lowest score. When the kept epoch needed the 1% too, a refit whose epochs bettered the holdout by less
-        # (a model near convergence, given a little new data) kept previous weights that scored worse.
-        patience_scores = best_scores.clone()
+        before_scores = holdout_scores()
+        # Patience counts 1% improvements (PETS, mbrl-lib) on the scores before the refit; the kept epoch is each
+        # member's lowest-scoring trained one. The weights a member came in with are no candidate: kept whenever no
+        # epoch of a refit bettered them, refit after refit (Pusher-v5: all 5 members in most refits after ~2,000
+        # steps), they froze the model on data it no longer took in, and its holdout MSE stalled ~20% above that of
+        # a run whose refits kept their trained epochs (thirty-fifth session). mbrl-lib never reverts either.
+        patience_scores = before_scores.clone()
+        best_scores = th.full_like(before_scores, math.inf)
         best_state = copy.deepcopy(self.state_dict())
         best_epoch = [0] * self.ensemble_size
         epochs_since_improvement = 0
@@ -737,4 +743,5 @@ class ProbabilisticEnsemble(nn.Module):
             n_holdout=n_holdout,
             seconds=time.perf_counter() - start,
             best_epoch_per_member=best_epoch,
+            members_improved=int((best_scores < before_scores).sum()),
         )

@@ -1101,9 +1101,9 @@ class PSMPC(BaseAlgorithm):
         self.logger.record("train/epistemic_std", report.epistemic_std)
         self.logger.record("train/aleatoric_std", report.aleatoric_std)
         self.logger.record("train/model_epochs", report.epochs)
-        # Members no epoch improved on this refit's holdout keep their previous weights: many of them, refit after
-        # refit, means the model stopped taking in new data.
-        self.logger.record("train/members_kept_previous", sum(epoch == 0 for epoch in report.best_epoch_per_member))
+        # Members whose kept (best trained) epoch scores better on the holdout than their weights before the refit:
+        # few of them, refit after refit, means the new data no longer improves the model.
+        self.logger.record("train/members_improved", report.members_improved)
         self.logger.record("train/fit_time", report.seconds)
         self.logger.record("train/n_transitions", report.n_train + report.n_holdout)
         self.logger.record("train/n_filtered_out", n_stored - len(data.obs))

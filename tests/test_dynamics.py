@@ -349,6 +349,31 @@ def test_a_refit_that_improves_the_holdout_by_less_than_1_percent_keeps_its_trai
     )
     assert report.epochs == 5
     assert all(epoch > 0 for epoch in report.best_epoch_per_member), report.best_epoch_per_member
+    assert report.members_improved == 3
+
+
+def test_a_refit_keeps_each_members_best_trained_epoch_even_when_none_beats_its_previous_weights() -> None:
+    """Kept whenever no epoch of a refit bettered them, the weights a member came in with froze Pusher-v5's model
+    refit after refit (all 5 members in most refits after ~2,000 steps), and its holdout MSE stalled ~20% above a
+    run's whose refits kept their trained epochs (thirty-fifth session)."""
+    obs, act, next_obs = linear_data(600, 0.05)
+    keys = np.random.default_rng(0).random(600)
+    ens = ProbabilisticEnsemble(2, 1, ensemble_size=3, hidden_sizes=(32, 32))
+    first = ens.fit(obs, act, next_obs, epochs=30, rng=np.random.default_rng(0), holdout_keys=keys)
+    assert first.members_improved == 3  # over random weights
+    before = [p.detach().clone() for p in ens.parameters()]
+    # A rate far too large: every epoch is worse on the holdout than the weights the refit started from.
+    report = ens.fit(
+        obs, act, next_obs, epochs=2, learning_rate=0.5, patience=5, rng=np.random.default_rng(1), holdout_keys=keys
+    )
+    assert report.members_improved == 0 and all(epoch > 0 for epoch in report.best_epoch_per_member)
+    assert report.holdout_mse > first.holdout_mse
+    assert not all(th.equal(a, b) for a, b in zip(before, ens.parameters()))
+    # Without epochs nothing is trained, and nothing changes.
+    trained = [p.detach().clone() for p in ens.parameters()]
+    none = ens.fit(obs, act, next_obs, epochs=0, rng=np.random.default_rng(2), holdout_keys=keys)
+    assert none.members_improved == 0 and none.best_epoch_per_member == [0, 0, 0]
+    assert all(th.allclose(a, b) for a, b in zip(trained, ens.parameters()))
 
 
 def test_fit_refuses_mismatched_shapes_values_beyond_float32_and_bad_rates() -> None:

@@ -90,10 +90,10 @@ def test_each_refit_logs_the_model_fit(tiny_kwargs) -> None:
     # episode ends, as in SB3's off-policy algorithms: the next one came after this budget).
     assert model._n_updates == 3 and len(fits) == 3
     for values in fits:
-        assert 0 <= values["train/members_kept_previous"] <= model.ensemble_size
+        assert 0 <= values["train/members_improved"] <= model.ensemble_size
         assert values["train/model_epochs"] <= model.model_epochs and np.isfinite(values["train/holdout_nll"])
     # The first fit starts from random weights: every member improves on them.
-    assert fits[0]["train/members_kept_previous"] == 0
+    assert fits[0]["train/members_improved"] == model.ensemble_size
     assert any("rollout/ep_rew_mean" in values for values in capture.dumps)
 
 
