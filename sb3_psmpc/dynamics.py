@@ -671,9 +671,9 @@ class ProbabilisticEnsemble(nn.Module):
         before_scores = holdout_scores()
         # Patience counts 1% improvements (PETS, mbrl-lib) on the scores before the refit; the kept epoch is each
         # member's lowest-scoring trained one. The weights a member came in with are no candidate: kept whenever no
-        # epoch of a refit bettered them, refit after refit (Pusher-v5: all 5 members in most refits after ~2,000
-        # steps), they froze the model on data it no longer took in, and its holdout MSE stalled ~20% above that of
-        # a run whose refits kept their trained epochs (thirty-fifth session). mbrl-lib never reverts either.
+        # epoch of a refit bettered them, refit after refit (Pusher-v5: all 5 members in every refit after ~2,900
+        # steps), they froze the model on data it no longer took in: by 4,900 steps its holdout MSE was 1.5x that of a
+        # run whose refits kept their trained epochs (thirty-fifth session). mbrl-lib never reverts either.
         patience_scores = before_scores.clone()
         best_scores = th.full_like(before_scores, math.inf)
         best_state = copy.deepcopy(self.state_dict())

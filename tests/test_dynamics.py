@@ -354,8 +354,8 @@ def test_a_refit_that_improves_the_holdout_by_less_than_1_percent_keeps_its_trai
 
 def test_a_refit_keeps_each_members_best_trained_epoch_even_when_none_beats_its_previous_weights() -> None:
     """Kept whenever no epoch of a refit bettered them, the weights a member came in with froze Pusher-v5's model
-    refit after refit (all 5 members in most refits after ~2,000 steps), and its holdout MSE stalled ~20% above a
-    run's whose refits kept their trained epochs (thirty-fifth session)."""
+    refit after refit (all 5 members in every refit after ~2,900 steps), and by 4,900 steps its holdout MSE was 1.5x
+    that of a run whose refits kept their trained epochs (thirty-fifth session)."""
     obs, act, next_obs = linear_data(600, 0.05)
     keys = np.random.default_rng(0).random(600)
     ens = ProbabilisticEnsemble(2, 1, ensemble_size=3, hidden_sizes=(32, 32))
