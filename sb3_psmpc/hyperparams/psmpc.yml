@@ -107,7 +107,7 @@ Pusher-v5:
     # The goal (obs 20-22) is the same point in every episode: the planner copies it instead of predicting it.
     # 3 seeds with it: -40.70 / -39.58 / -39.06 at 10k (docs/benchmarks.md, twenty-fifth session); with the model's
     # constant-dims fix (twenty-sixth): -41.49 / -39.64 / -41.85; fp32 on Zen 3 (thirty-second/third): -48.24 / -39.82 / -41.03;
-    # refits keeping each member's best trained epoch (thirty-fifth): seed 0 -39.42 at 5k (-45.70 before), 10k unmeasured.
+    # refits keeping each member's best trained epoch (thirty-fifth): seed 0 -39.42 at 5k (-45.70 before), -42.14 at 10k.
     frozen_obs_dims: [20, 21, 22]
 
 HalfCheetah-v5:
