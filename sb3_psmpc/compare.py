@@ -600,6 +600,7 @@ def main(argv: Sequence[str] | None = None) -> None:
 
     from sb3_psmpc import load_hyperparams
 
+    @functools.cache  # read per env once: each call parses the YAML, and the resume asks per earlier row
     def default_budget(env_id: str) -> int:
         try:
             return int(load_hyperparams(env_id, with_meta=True)["n_timesteps"])
